@@ -1,0 +1,32 @@
+cmake_minimum_required(VERSION 3.18)
+project(ehservo VERSION 0.1.0 LANGUAGES CXX)
+
+option(EHSERVO_BUILD_TESTS "Build the C++ unit tests (doctest, ctest)" ON)
+option(EHSERVO_BUILD_PYTHON "Build the pybind11 module ehservo._core" OFF)
+
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+
+# The real-time library: headers only, on Eigen.
+add_library(ehservo INTERFACE)
+add_library(ehservo::ehservo ALIAS ehservo)
+target_include_directories(ehservo INTERFACE $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>)
+target_link_libraries(ehservo INTERFACE Eigen3::Eigen)
+target_compile_features(ehservo INTERFACE cxx_std_17)
+
+# Setup-time configuration (config.hpp, scenario.hpp): adds toml++, used in
+# its header-only form so nothing links against a shared toml++ at run time.
+find_path(EHSERVO_TOMLPLUSPLUS_INCLUDE_DIR toml++/toml.h REQUIRED)
+add_library(ehservo_config INTERFACE)
+add_library(ehservo::config ALIAS ehservo_config)
+target_include_directories(ehservo_config SYSTEM INTERFACE ${EHSERVO_TOMLPLUSPLUS_INCLUDE_DIR})
+target_compile_definitions(ehservo_config INTERFACE TOML_HEADER_ONLY=1 TOML_ENABLE_FORMATTERS=0)
+target_link_libraries(ehservo_config INTERFACE ehservo::ehservo)
+
+if(EHSERVO_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(cpp/tests)
+endif()
+
+if(EHSERVO_BUILD_PYTHON)
+  add_subdirectory(bindings)
+endif()

@@ -1,0 +1,11 @@
+#include "bind.hpp"
+
+PYBIND11_MODULE(_core, m) {
+  m.doc() =
+      "ehservo's C++ core: the cylinder plant, the controllers, the fixed-step simulator and the scenario loader. "
+      "Use it through the ehservo package.";
+  m.attr("SCHEMA_VERSION") = ehservo::kSchemaVersion;
+  ehservo::python::bind_sim(m);
+  ehservo::python::bind_plant(m);
+  ehservo::python::bind_controllers(m);
+}

@@ -1,0 +1,118 @@
+// Case 2's C2, after ref. [20]: adaptive robust backstepping with a
+// fourth-order extended state observer and the same two networks, without
+// prescribed performance and without dynamic surface filters (the Case 2
+// listing):
+//   z1 = x1 − x1d,  α1 = ẋ1d − k1·z1,  z2 = x2 − α1,
+//   α2 = θ̂1·x2 − Ŵ1ᵀh(X1) + α̇1 − k2·z2 − ks2·z2,  z3 = x3 − α2,
+//   u_a = [θ̂2·(l1A1 + l2A2)·x2 + θ̂3·(l1 + l2)(p1 − p2) + α̇2 − x̂4
+//          − Ŵ2ᵀh(X2)] / (θ̂4·(l1g1 + l2g2)),  u_s as in (38).
+// α̇1 = ẍ1d − k1·(x2 − ẋ1d) is exact. α̇2 has no filter here, which is the
+// point of the comparison; sampled, it is the backward difference of α2
+// over one period (zero on the first sample).
+#pragma once
+
+#include "ehservo/adaptive_robust_law.hpp"
+#include "ehservo/controller_diagnostics.hpp"
+#include "ehservo/cylinder_model.hpp"
+#include "ehservo/extended_state_observer.hpp"
+#include "ehservo/reference_trajectory.hpp"
+
+namespace ehservo {
+
+struct ArcEsoNnGains {
+  AdaptiveRobustGains arc;
+  Scalar observer_bandwidth_rad_s = 20.0;  // ω0
+  Vector4 observer_initial = Vector4::Zero();  // x̂(0)
+
+  template <class V>
+  void visit(V& v) {
+    v("observer_bandwidth_rad_s", observer_bandwidth_rad_s);
+    v("observer_initial", observer_initial);
+    arc.visit(v);
+  }
+};
+
+class ArcEsoNn {
+ public:
+  ArcEsoNn(const CylinderModel& model, const ParameterBox& box, const ArcEsoNnGains& gains, Scalar period_s) noexcept
+      : model_(model), g_(gains), h_(period_s), eso_(gains.observer_bandwidth_rad_s), est_(gains.arc, box) {
+    eso_.reset(g_.observer_initial);
+  }
+
+  void reset() noexcept {
+    est_.reset();
+    eso_.reset(g_.observer_initial);
+    started_ = false;
+    diag_ = ControllerDiagnostics{};
+  }
+
+  // One control period. Real-time: no allocation, no exception, no blocking.
+  Scalar update(Scalar /*t*/, const Reference& r, const Measurement& y) noexcept {
+    const AdaptiveRobustGains& a = g_.arc;
+    const Scalar x2 = y.velocity_m_s;
+    const Scalar z1 = y.position_m - r.x;
+    const Scalar alpha1 = r.v - a.k1 * z1;
+    const Scalar alpha1_dot = r.a - a.k1 * (x2 - r.v);
+    const Scalar z2 = x2 - alpha1;
+
+    Network1::Vector X1;
+    X1 << 1, r.x, r.v, r.a, z1, z2;
+    const Network1::Vector h1 = est_.network1().hidden(X1);
+    const ParameterVector& th = est_.theta();
+    const ParameterVector th_err = est_.box().max_error(th);
+    const bool nn = est_.networks();
+    const Scalar nn1 = nn ? est_.network1().output(h1) : 0;
+    const Scalar ks2 = robust_gain_ks2(a.robust, th_err[0], x2, nn ? a.robust.w1_error_bound * h1.norm() : 0);
+    const Scalar alpha2 = th[0] * x2 - nn1 + alpha1_dot - (a.k2 + ks2) * z2;
+    const Scalar alpha2_dot = started_ ? (alpha2 - alpha2_prev_) / h_ : 0;
+
+    const HydraulicTerms hy = hydraulic_terms(model_, y);
+    const Scalar z3 = hy.x3 - alpha2;
+    Network2::Vector X2;
+    X2 << X1, z3;
+    const Network2::Vector h2 = est_.network2().hidden(X2);
+    const Scalar nn2 = nn ? est_.network2().output(h2) : 0;
+    const PressureLoopOutput pl =
+        pressure_loop_control(hy, x2, alpha2_dot, z3, nn2 + eso_.disturbance(), th, th_err, est_.box().min[3], a.k3,
+                              a.robust, nn ? a.robust.w2_error_bound * h2.norm() : 0);
+
+    diag_.e = z1;
+    diag_.z1 = z1;
+    diag_.z2 = z2;
+    diag_.z3 = z3;
+    diag_.u_a = pl.u_a;
+    diag_.u_s = pl.u_s;
+    diag_.ks2 = ks2;
+    diag_.ks3 = pl.ks3;
+    diag_.nn1 = nn1;
+    diag_.nn2 = nn2;
+    diag_.disturbance = eso_.disturbance();
+    diag_.theta_hat = th;
+
+    // The observer's model terms, with the u this sample applies.
+    const Scalar model2 = -th[0] * x2;
+    const Scalar model3 = -th[1] * hy.velocity_gain * x2 - th[2] * hy.leakage_term + th[3] * pl.valve_gain * pl.u;
+    eso_.advance(y.position_m, model2, model3, h_);
+    est_.adapt(adaptation_function(x2, z2, z3, pl.phi_x), h1, z2, h2, z3, h_);
+    alpha2_prev_ = alpha2;
+    started_ = true;
+    return pl.u;
+  }
+
+  const ControllerDiagnostics& diagnostics() const noexcept { return diag_; }
+  const AdaptiveEstimates& estimates() const noexcept { return est_; }
+  const ExtendedStateObserver& observer() const noexcept { return eso_; }
+  Scalar period_s() const noexcept { return h_; }
+
+ private:
+  CylinderModel model_;
+  ArcEsoNnGains g_;
+  Scalar h_;
+  ExtendedStateObserver eso_;
+  AdaptiveEstimates est_;
+  Scalar alpha2_prev_ = 0;
+  bool started_ = false;
+  ControllerDiagnostics diag_;
+};
+
+}  // namespace ehservo

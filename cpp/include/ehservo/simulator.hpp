@@ -1,0 +1,149 @@
+// Deterministic fixed-step closed-loop simulation.
+//
+// At each sample t_k = k·h (h the controller period; t_k by multiplication,
+// never by accumulation) the sensor is read, the controller computes u_k, a
+// trace row is written, and the plant is integrated over [t_k, t_k + h] by
+// `plant_substeps` classic RK4 steps with u_k held (zero-order hold). The
+// controller advances its own states inside update() (each controller
+// documents how). Nothing depends on wall time or on threads, so the same
+// inputs give bit-identical traces.
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+#include "ehservo/asymmetric_cylinder.hpp"
+#include "ehservo/position_sensor.hpp"
+#include "ehservo/reference_trajectory.hpp"
+
+namespace ehservo {
+
+struct SimulationParams {
+  Scalar duration_s = 10.0;
+  Scalar controller_period_s = 1e-4;
+  int plant_substeps = 2;
+
+  template <class V>
+  void visit(V& v) {
+    v("duration_s", duration_s);
+    v("controller_period_s", controller_period_s);
+    v("plant_substeps", plant_substeps);
+  }
+
+  Eigen::Index samples() const noexcept {
+    return static_cast<Eigen::Index>(std::llround(duration_s / controller_period_s));
+  }
+};
+
+// Channels of a trace row, in column order.
+enum TraceChannel : int {
+  kTime,
+  kReference,
+  kReferenceVelocity,
+  kPosition,
+  kMeasuredPosition,
+  kVelocity,
+  kPressure1,
+  kPressure2,
+  kCommand,
+  kValveInput,
+  kError,
+  kRho,
+  kZ1,
+  kZ2,
+  kZ3,
+  kTheta1,
+  kTheta2,
+  kTheta3,
+  kTheta4,
+  kNetwork1,
+  kNetwork2,
+  kKs2,
+  kKs3,
+  kCommandModel,
+  kCommandRobust,
+  kObserverDisturbance,
+  kTraceChannelCount
+};
+
+inline constexpr const char* kTraceChannelNames[kTraceChannelCount] = {
+    "t_s",      "x1d_m",    "x1d_dot_m_s", "x1_m",     "x1_measured_m", "x2_m_s",   "p1_pa",
+    "p2_pa",    "u",        "u_valve",     "e_m",      "rho_m",         "z1",       "z2",
+    "z3",       "theta1_hat", "theta2_hat", "theta3_hat", "theta4_hat", "nn1_m_s2", "nn2_m_s3",
+    "ks2",      "ks3",      "u_a",         "u_s",      "eso_x4_m_s3"};
+
+using TraceMatrix = Eigen::Matrix<Scalar, Eigen::Dynamic, kTraceChannelCount, Eigen::RowMajor>;
+
+struct Trace {
+  TraceMatrix data;               // allocated by allocate(), before the run
+  Eigen::Index rows_written = 0;  // < rows() only if the run diverged
+  bool diverged = false;          // a state or u became non-finite
+  Scalar diverged_at_s = 0;
+  std::uint64_t funnel_clips = 0;
+
+  // Setup: the only allocation of a simulation.
+  void allocate(Eigen::Index rows) { data.setConstant(rows, kTraceChannelCount, ControllerDiagnostics::kNone); }
+};
+
+// Runs the closed loop from `initial` for sim.samples() samples into the
+// preallocated `trace`. The controller is reset first. Allocates nothing,
+// never throws; `trace` must have been allocated with sim.samples() rows.
+template <class Controller>
+void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const TrajectoryParams& trajectory,
+              Controller& controller, const SimulationParams& sim, Trace& trace) noexcept {
+  const Scalar h = sim.controller_period_s;
+  const Scalar hs = h / sim.plant_substeps;
+  const Eigen::Index n = trace.data.rows();
+  PositionSensor sensor(plant.params().position_noise);
+  PlantState s = initial;
+  controller.reset();
+  trace.rows_written = 0;
+  trace.diverged = false;
+  for (Eigen::Index k = 0; k < n; ++k) {
+    const Scalar t = static_cast<Scalar>(k) * h;
+    const Reference r = evaluate(trajectory, t);
+    Measurement y;
+    y.position_m = sensor.measure(s.position(), t);
+    y.velocity_m_s = s.velocity();
+    y.p1_pa = s.p1();
+    y.p2_pa = s.p2();
+    const Scalar u = controller.update(t, r, y);
+    const ControllerDiagnostics& d = controller.diagnostics();
+
+    auto row = trace.data.row(k);
+    row[kTime] = t;
+    row[kReference] = r.x;
+    row[kReferenceVelocity] = r.v;
+    row[kPosition] = s.position();
+    row[kMeasuredPosition] = y.position_m;
+    row[kVelocity] = s.velocity();
+    row[kPressure1] = s.p1();
+    row[kPressure2] = s.p2();
+    row[kCommand] = u;
+    row[kValveInput] = plant.valve_input(u);
+    row[kError] = s.position() - r.x;  // the true error, not the measured one
+    row[kRho] = d.rho;
+    row[kZ1] = d.z1;
+    row[kZ2] = d.z2;
+    row[kZ3] = d.z3;
+    row.template segment<4>(kTheta1) = d.theta_hat.transpose();
+    row[kNetwork1] = d.nn1;
+    row[kNetwork2] = d.nn2;
+    row[kKs2] = d.ks2;
+    row[kKs3] = d.ks3;
+    row[kCommandModel] = d.u_a;
+    row[kCommandRobust] = d.u_s;
+    row[kObserverDisturbance] = d.disturbance;
+    trace.rows_written = k + 1;
+    trace.funnel_clips = d.funnel_clips;
+
+    if (!std::isfinite(u) || !s.q.allFinite()) {
+      trace.diverged = true;
+      trace.diverged_at_s = t;
+      return;
+    }
+    for (int i = 0; i < sim.plant_substeps; ++i) plant.step_rk4(s, u, t + i * hs, hs);
+  }
+}
+
+}  // namespace ehservo

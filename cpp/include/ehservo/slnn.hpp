@@ -1,0 +1,92 @@
+// Single-hidden-layer neural network of Section 3.3, eqs. (16)-(21):
+//   f̂(X) = Ŵᵀ·h(X)                                                   (19)
+//   Ŵ̇ = Γ_W·π,  π_w1 = h(X1)·z2,  π_w2 = h(X2)·z3                    (20), (21)
+//
+// The paper gives W1 six weights for the six inputs X1 = [1, x1d, ẋ1d,
+// ẍ1d, z1, z2] and W2 seven for X2 = [X1; z3], so the hidden layer has one
+// node per input: node j sees the j-th input alone.
+//
+// Normalisation (open in the paper; one rule for every case): each input is
+// divided by the magnitude it is expected to have, X̄_j = X_j/B_j, so that
+// every node works in the near-linear range of h instead of seeing 0.02 m
+// as "zero" next to the bias 1. The same bound normalises the error that
+// drives the adaptation, π = h(X̄)·z/B_z. Without it the rates Γ_W are
+// in units of the raw error, and z2 ~ 10⁻³ m/s makes Case 1's Γ_W1 = 14
+// learn on a time scale of a minute; with it the networks learn within the
+// run (README: "The networks earn their place"). The bounds are
+// configuration; firmware_config/README.md gives the rule that fills them.
+//
+// Sign of (20): z2's error equation (33) carries −W̃1ᵀh(X1), so with the
+// term ½·W̃ᵀΓ⁻¹W̃ in the Lyapunov function, V̇ ∋ W̃ᵀ(Γ⁻¹Ŵ̇ − h·z2), which
+// vanishes for Ŵ̇ = +Γ·h·z2. Likewise for W2 with z3 in (39).
+#pragma once
+
+#include <cmath>
+
+#include "ehservo/types.hpp"
+
+namespace ehservo {
+
+// h(s) = a/(1 + e^(−b·s)) + c. With a = 2, b = 1, c = −1 it is the bipolar
+// sigmoid tanh(s/2): zero-centred, bounded in (−1, 1), smooth, and close to
+// linear for |s| ≲ 1, where the scaled inputs live.
+struct ModifiedSigmoid {
+  Scalar gain_a = 2.0;
+  Scalar slope_b = 1.0;
+  Scalar offset_c = -1.0;
+
+  Scalar operator()(Scalar s) const noexcept { return gain_a / (1 + std::exp(-slope_b * s)) + offset_c; }
+
+  template <class V>
+  void visit(V& v) {
+    v("gain_a", gain_a);
+    v("slope_b", slope_b);
+    v("offset_c", offset_c);
+  }
+};
+
+// B_j for X2 = [1, x1d, ẋ1d, ẍ1d, z1, z2, z3]; X1 uses the first six.
+using NetworkInputBound = Eigen::Matrix<Scalar, 7, 1>;
+
+template <int N>
+class SingleHiddenLayerNetwork {
+ public:
+  using Vector = Eigen::Matrix<Scalar, N, 1>;
+
+  // The adapting error is the last input of X (z2 for N = 6, z3 for N = 7),
+  // so its bound is the last bound.
+  SingleHiddenLayerNetwork(const ModifiedSigmoid& h, const NetworkInputBound& bound, const Vector& rate,
+                           const Vector& initial_weights) noexcept
+      : h_(h),
+        scale_(bound.template head<N>().cwiseInverse()),
+        rate_(rate * scale_[N - 1]),
+        w0_(initial_weights),
+        w_(initial_weights) {}
+
+  void reset() noexcept { w_ = w0_; }
+
+  // h(X), node by node.
+  Vector hidden(const Vector& x) const noexcept {
+    Vector out;
+    for (int j = 0; j < N; ++j) out[j] = h_(scale_[j] * x[j]);
+    return out;
+  }
+
+  Scalar output(const Vector& hidden_out) const noexcept { return w_.dot(hidden_out); }  // eq. (19)
+
+  // One forward-Euler step of (20) with π = h(X̄)·z/B_z.
+  void adapt(const Vector& hidden_out, Scalar z, Scalar h_step) noexcept {
+    w_ += h_step * rate_.cwiseProduct(hidden_out) * z;
+  }
+
+  const Vector& weights() const noexcept { return w_; }
+
+ private:
+  ModifiedSigmoid h_;
+  Vector scale_;
+  Vector rate_;
+  Vector w0_;
+  Vector w_;
+};
+
+}  // namespace ehservo
