@@ -83,6 +83,10 @@ struct AdaptiveRobustGains {
   RobustGainParams robust;
   ParameterVector rate_theta = ParameterVector(4.5e3, 4e9, 9e-10, 1e-4);  // Γθ diagonal
   ParameterVector initial_theta = ParameterVector(0.1, 1e6, 0.0, 0.05);   // θ̂(0)
+  // (14) asks θmin ≤ θ̂(0) ≤ θmax, and the paper's θ̂(0) are outside. true:
+  // start from θ̂(0) projected onto the box, as (14) requires; false: start
+  // where the file says and let the projection only move inward.
+  bool project_initial_theta = true;
   bool adaptation = true;
   bool networks = true;
   NetworkParams network;
@@ -96,6 +100,7 @@ struct AdaptiveRobustGains {
     v("networks", networks);
     v("rate_theta", rate_theta);
     v("initial_theta", initial_theta);
+    v("project_initial_theta", project_initial_theta);
     v.section("robust", robust);
     v.section("network", network);
   }
@@ -109,8 +114,9 @@ class AdaptiveEstimates {
   AdaptiveEstimates(const AdaptiveRobustGains& g, const ParameterBox& box) noexcept
       : projection_(box),
         rate_theta_(g.rate_theta),
-        theta0_(g.initial_theta),
-        theta_(g.initial_theta),
+        theta0_(g.project_initial_theta ? ParameterVector(g.initial_theta.cwiseMax(box.min).cwiseMin(box.max))
+                                        : g.initial_theta),
+        theta_(theta0_),
         adaptation_(g.adaptation),
         networks_(g.networks),
         nn1_(g.network.activation, g.network.input_bound, g.network.rate_w1, g.network.initial_w1),
@@ -127,6 +133,11 @@ class AdaptiveEstimates {
   bool networks() const noexcept { return networks_; }
   const Network1& network1() const noexcept { return nn1_; }
   const Network2& network2() const noexcept { return nn2_; }
+
+  // θ̂̇ = Proj(Γθ·τ) of (14), without applying it (zero with adaptation off).
+  ParameterVector theta_rate(const ParameterVector& tau) const noexcept {
+    return adaptation_ ? projection_.rate(theta_, rate_theta_.cwiseProduct(tau)) : ParameterVector::Zero();
+  }
 
   // θ̂ ← θ̂ + h·Proj(Γθ·τ) (14); Ŵ ← Ŵ + h·Γ_W·π (20), (21).
   void adapt(const ParameterVector& tau, const Network1::Vector& h1, Scalar z2, const Network2::Vector& h2,

@@ -37,6 +37,12 @@ struct ModifiedSigmoid {
 
   Scalar operator()(Scalar s) const noexcept { return gain_a / (1 + std::exp(-slope_b * s)) + offset_c; }
 
+  // dh/ds = a·b·e^(−b·s)/(1 + e^(−b·s))².
+  Scalar slope(Scalar s) const noexcept {
+    const Scalar q = std::exp(-slope_b * s);
+    return gain_a * slope_b * q / ((1 + q) * (1 + q));
+  }
+
   template <class V>
   void visit(V& v) {
     v("gain_a", gain_a);
@@ -72,12 +78,22 @@ class SingleHiddenLayerNetwork {
     return out;
   }
 
+  // ∂h_j/∂X_j, node by node (for the time derivative of h(X(t))).
+  Vector hidden_slope(const Vector& x) const noexcept {
+    Vector out;
+    for (int j = 0; j < N; ++j) out[j] = scale_[j] * h_.slope(scale_[j] * x[j]);
+    return out;
+  }
+
   Scalar output(const Vector& hidden_out) const noexcept { return w_.dot(hidden_out); }  // eq. (19)
 
-  // One forward-Euler step of (20) with π = h(X̄)·z/B_z.
-  void adapt(const Vector& hidden_out, Scalar z, Scalar h_step) noexcept {
-    w_ += h_step * rate_.cwiseProduct(hidden_out) * z;
+  // Ŵ̇ of (20) for π = h(X̄)·z/B_z, without applying it.
+  Vector weight_rate(const Vector& hidden_out, Scalar z) const noexcept {
+    return rate_.cwiseProduct(hidden_out) * z;
   }
+
+  // One forward-Euler step of (20) with π = h(X̄)·z/B_z.
+  void adapt(const Vector& hidden_out, Scalar z, Scalar h_step) noexcept { w_ += h_step * weight_rate(hidden_out, z); }
 
   const Vector& weights() const noexcept { return w_; }
 
