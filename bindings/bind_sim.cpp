@@ -134,6 +134,14 @@ void bind_sim(py::module_& m) {
       py::arg("text"), py::arg("name") = "<string>", py::arg("overrides") = ConfigOverrides{},
       "As load_case, from TOML text; `name` stands for the file in messages.");
 
+  m.def(
+      "reference_at",
+      [](const py::object& config, Scalar t) {
+        const Reference r = evaluate(config_of(config).trajectory, t);
+        return Vector4(r.x, r.v, r.a, r.j);
+      },
+      py::arg("config"), py::arg("t_s"), "[x1d_m, v_m_s, a_m_s2, jerk_m_s3] of the scenario's trajectory at t_s.");
+
   m.attr("TRACE_CHANNELS") = [] {
     py::list names;
     for (const char* n : kTraceChannelNames) names.append(n);

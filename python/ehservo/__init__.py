@@ -14,6 +14,7 @@ from ehservo._core import (
     Ppnarc,
     SimulationResult,
     make_controller,
+    reference_at,
 )
 from ehservo.scenarios import case_path, load_case, load_case_text, simulate
 
@@ -30,5 +31,6 @@ __all__ = [
     "load_case",
     "load_case_text",
     "make_controller",
+    "reference_at",
     "simulate",
 ]
