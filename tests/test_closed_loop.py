@@ -168,3 +168,14 @@ def test_stand_alone_controller_matches_the_simulator():
         measurement = [row[C["x1_measured_m"]], row[C["x2_m_s"]], row[C["p1_pa"]], row[C["p2_pa"]]]
         u = controller.update(t_s=t, reference=reference, measurement=measurement)
         assert u == row[C["u"]]
+
+
+def test_realistic_rig_example_runs_clean():
+    from ehservo.scenarios import config_root
+
+    config, result = run(config_root() / "realistic.toml", "C1")
+    trace = result.trace
+    assert np.max(np.abs(trace[:, C["u"]])) <= 10.0
+    e = window_errors(config, result)
+    rho_inf = config.to_dict()["controllers"]["C1"]["performance"]["rho_inf_m"]
+    assert np.max(np.abs(e)) < rho_inf

@@ -16,7 +16,7 @@ from ehservo import _core
 CASES = (1, 2, 3)
 
 
-def _config_root() -> Path:
+def config_root() -> Path:
     """firmware_config/ of the source tree, or the copy installed with the package."""
     here = Path(__file__).resolve().parent
     for candidate in (here / "firmware_config", here.parents[1] / "firmware_config"):
@@ -29,7 +29,7 @@ def case_path(case: int) -> Path:
     """Path of the paper's Case `case` scenario file."""
     if case not in CASES:
         raise ValueError(f"case must be one of {CASES}, got {case!r}")
-    return _config_root() / "cases" / f"case{case}.toml"
+    return config_root() / "cases" / f"case{case}.toml"
 
 
 def toml_literal(value: Any) -> str:
