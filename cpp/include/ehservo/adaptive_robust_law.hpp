@@ -15,6 +15,7 @@
 
 #include <cmath>
 
+#include "ehservo/controller_diagnostics.hpp"
 #include "ehservo/cylinder_model.hpp"
 #include "ehservo/discontinuous_projection.hpp"
 #include "ehservo/slnn.hpp"
@@ -212,6 +213,21 @@ inline PressureLoopOutput pressure_loop_control(const HydraulicTerms& hy, Scalar
 // τ of (44).
 inline ParameterVector adaptation_function(Scalar x2, Scalar z2, Scalar z3, const Vector3& phi_x) noexcept {
   return ParameterVector(-x2 * z2, phi_x[0] * z3, phi_x[1] * z3, phi_x[2] * z3);
+}
+
+// What both adaptive controllers report after a step.
+inline void record_backstepping(ControllerDiagnostics& d, Scalar z1, Scalar z2, Scalar z3, Scalar ks2, Scalar nn1,
+                                Scalar nn2, const PressureLoopOutput& pl, const ParameterVector& theta_hat) noexcept {
+  d.z1 = z1;
+  d.z2 = z2;
+  d.z3 = z3;
+  d.u_a = pl.u_a;
+  d.u_s = pl.u_s;
+  d.ks2 = ks2;
+  d.ks3 = pl.ks3;
+  d.nn1 = nn1;
+  d.nn2 = nn2;
+  d.theta_hat = theta_hat;
 }
 
 }  // namespace ehservo

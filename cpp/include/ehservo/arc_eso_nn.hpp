@@ -105,17 +105,8 @@ class ArcEsoNn {
                               rb, nn ? rb.w2_error_bound * h2.norm() : 0);
 
     diag_.e = z1;
-    diag_.z1 = z1;
-    diag_.z2 = z2;
-    diag_.z3 = z3;
-    diag_.u_a = pl.u_a;
-    diag_.u_s = pl.u_s;
-    diag_.ks2 = ks2;
-    diag_.ks3 = pl.ks3;
-    diag_.nn1 = nn1;
-    diag_.nn2 = nn2;
     diag_.disturbance = eso_.disturbance();
-    diag_.theta_hat = th;
+    record_backstepping(diag_, z1, z2, z3, ks2, nn1, nn2, pl, th);
 
     // The observer's model terms, with the u this sample applies.
     const Scalar model2 = -th[0] * x2;

@@ -301,6 +301,14 @@ class Validator {
     if (!(x < bound))
       fail(key, detail::format_real(x) + " must be < " + bound_name + " = " + detail::format_real(bound));
   }
+  void greater(const std::string& key, Scalar x, const std::string& bound_name, Scalar bound) {
+    if (!(x > bound))
+      fail(key, detail::format_real(x) + " must be > " + bound_name + " = " + detail::format_real(bound));
+  }
+  void at_least(const std::string& key, Scalar x, const std::string& bound_name, Scalar bound) {
+    if (!(x >= bound))
+      fail(key, detail::format_real(x) + " must be >= " + bound_name + " = " + detail::format_real(bound));
+  }
   void within(const std::string& key, Scalar x, const std::string& lo_name, Scalar lo, const std::string& hi_name,
               Scalar hi) {
     if (!(x >= lo && x <= hi))
@@ -324,20 +332,25 @@ class Validator {
 
 namespace detail {
 
+// Mass, areas, dead volumes and pressures: the plant's and the controller's
+// model have the same keys.
+template <class P>
+void validate_geometry(Validator& v, const std::string& k, const P& p) {
+  v.positive(k + ".mass_kg", p.mass_kg);
+  v.positive(k + ".area_a1_m2", p.area_a1_m2);
+  v.positive(k + ".area_a2_m2", p.area_a2_m2);
+  v.positive(k + ".volume_v01_m3", p.volume_v01_m3);
+  v.positive(k + ".volume_v02_m3", p.volume_v02_m3);
+  v.non_negative(k + ".return_pressure_pa", p.return_pressure_pa);
+  v.greater(k + ".supply_pressure_pa", p.supply_pressure_pa, "return_pressure_pa", p.return_pressure_pa);
+}
+
 inline void validate_plant(Validator& v, const CylinderParams& p) {
-  v.positive("plant.mass_kg", p.mass_kg);
+  validate_geometry(v, "plant", p);
   v.positive("plant.bulk_modulus_pa", p.bulk_modulus_pa);
-  v.positive("plant.area_a1_m2", p.area_a1_m2);
-  v.positive("plant.area_a2_m2", p.area_a2_m2);
-  v.positive("plant.volume_v01_m3", p.volume_v01_m3);
-  v.positive("plant.volume_v02_m3", p.volume_v02_m3);
   v.non_negative("plant.internal_leakage_m3_per_s_pa", p.internal_leakage_m3_per_s_pa);
   v.non_negative("plant.viscous_friction_n_s_per_m", p.viscous_friction_n_s_per_m);
   v.positive("plant.valve_gain_kq", p.valve_gain_kq);
-  v.non_negative("plant.return_pressure_pa", p.return_pressure_pa);
-  if (!(p.supply_pressure_pa > p.return_pressure_pa))
-    v.fail("plant.supply_pressure_pa", format_real(p.supply_pressure_pa) + " must be > return_pressure_pa = " +
-                                           format_real(p.return_pressure_pa));
   v.non_negative("plant.unmodelled.external_leakage_1_m3_per_s_pa", p.unmodelled.external_leakage_1_m3_per_s_pa);
   v.non_negative("plant.unmodelled.external_leakage_2_m3_per_s_pa", p.unmodelled.external_leakage_2_m3_per_s_pa);
   v.non_negative("plant.unmodelled.quadratic_drag_n_s2_per_m2", p.unmodelled.quadratic_drag_n_s2_per_m2);
@@ -346,15 +359,10 @@ inline void validate_plant(Validator& v, const CylinderParams& p) {
   v.non_negative("plant.valve.dead_zone_v", p.valve.dead_zone_v);
   v.positive("plant.valve.saturation_v", p.valve.saturation_v);
   v.non_negative("plant.friction.coulomb_n", p.friction.coulomb_n);
-  if (!(p.friction.breakaway_n >= p.friction.coulomb_n))
-    v.fail("plant.friction.breakaway_n", format_real(p.friction.breakaway_n) + " must be >= coulomb_n = " +
-                                             format_real(p.friction.coulomb_n));
+  v.at_least("plant.friction.breakaway_n", p.friction.breakaway_n, "coulomb_n", p.friction.coulomb_n);
   v.positive("plant.friction.stribeck_velocity_m_per_s", p.friction.stribeck_velocity_m_per_s);
   v.positive("plant.friction.smoothing_velocity_m_per_s", p.friction.smoothing_velocity_m_per_s);
-  if (!(p.end_stops.min_position_m < p.end_stops.max_position_m))
-    v.fail("plant.end_stops.min_position_m", format_real(p.end_stops.min_position_m) +
-                                                 " must be < max_position_m = " +
-                                                 format_real(p.end_stops.max_position_m));
+  v.less("plant.end_stops.min_position_m", p.end_stops.min_position_m, "max_position_m", p.end_stops.max_position_m);
   v.positive("plant.end_stops.stiffness_n_per_m", p.end_stops.stiffness_n_per_m);
   v.non_negative("plant.end_stops.damping_n_s_per_m", p.end_stops.damping_n_s_per_m);
   v.non_negative("plant.position_noise.power_m2_s", p.position_noise.power_m2_s);
@@ -387,9 +395,7 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   if (c.simulation.controller_period_s > 0 && c.simulation.duration_s / c.simulation.controller_period_s > 1e8)
     v.fail("simulation.duration_s", "more than 1e8 samples: the trace would not fit in memory");
   v.positive("metrics.window_s", c.metrics.window_s);
-  if (!(c.metrics.window_s <= c.simulation.duration_s))
-    v.fail("metrics.window_s", format_real(c.metrics.window_s) + " must be <= simulation.duration_s = " +
-                                   format_real(c.simulation.duration_s));
+  v.at_least("simulation.duration_s", c.simulation.duration_s, "metrics.window_s", c.metrics.window_s);
   validate_plant(v, c.plant);
 
   const CylinderParams& p = c.plant;
@@ -404,17 +410,8 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   v.positive("trajectory.frequency_rad_s", c.trajectory.frequency_rad_s);
   v.positive("trajectory.ramp_time_constant_s", c.trajectory.ramp_time_constant_s);
 
-  const CylinderModel& m = c.controller_model;
-  v.positive("controller_model.mass_kg", m.mass_kg);
-  v.positive("controller_model.area_a1_m2", m.area_a1_m2);
-  v.positive("controller_model.area_a2_m2", m.area_a2_m2);
-  v.positive("controller_model.volume_v01_m3", m.volume_v01_m3);
-  v.positive("controller_model.volume_v02_m3", m.volume_v02_m3);
-  v.positive("controller_model.min_pressure_drop_pa", m.min_pressure_drop_pa);
-  if (!(m.supply_pressure_pa > m.return_pressure_pa))
-    v.fail("controller_model.supply_pressure_pa", format_real(m.supply_pressure_pa) +
-                                                      " must be > return_pressure_pa = " +
-                                                      format_real(m.return_pressure_pa));
+  validate_geometry(v, "controller_model", c.controller_model);
+  v.positive("controller_model.min_pressure_drop_pa", c.controller_model.min_pressure_drop_pa);
 
   const ParameterBox& box = c.parameter_box;
   for (int i = 0; i < 4; ++i) {
@@ -435,9 +432,7 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
       v.positive(k + ".eta3_s", g->eta3_s);
       const PerformanceFunctionParams& pf = g->performance;
       v.positive(k + ".performance.rho_inf_m", pf.rho_inf_m);
-      if (!(pf.rho0_m > pf.rho_inf_m))
-        v.fail(k + ".performance.rho0_m", format_real(pf.rho0_m) + " must be > rho_inf_m = " +
-                                              format_real(pf.rho_inf_m));
+      v.greater(k + ".performance.rho0_m", pf.rho0_m, "rho_inf_m", pf.rho_inf_m);
       v.positive(k + ".performance.rate_k", pf.rate_k);
       v.positive(k + ".performance.settling_time_s", pf.settling_time_s);
       // Remark 1: the funnel must contain the initial error.

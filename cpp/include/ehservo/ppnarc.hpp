@@ -99,16 +99,7 @@ class Ppnarc {
 
     diag_.e = e;
     diag_.rho = pf.rho;
-    diag_.z1 = z1;
-    diag_.z2 = z2;
-    diag_.z3 = z3;
-    diag_.u_a = pl.u_a;
-    diag_.u_s = pl.u_s;
-    diag_.ks2 = ks2;
-    diag_.ks3 = pl.ks3;
-    diag_.nn1 = nn1;
-    diag_.nn2 = nn2;
-    diag_.theta_hat = th;
+    record_backstepping(diag_, z1, z2, z3, ks2, nn1, nn2, pl, th);
     diag_.funnel_clips += te.clipped ? 1 : 0;
 
     // Advance to the next sample: (14), (20)-(21) by Euler, (25), (30) exactly.
