@@ -1,0 +1,352 @@
+"""The ``ehservo`` command line: reproduce the paper's cases, or simulate any scenario.
+
+    ehservo reproduce --case {1,2,3,all} --out DIR
+    ehservo simulate CONFIG.toml [--controller KEY ...] [--set key=value ...] --out DIR
+
+Every input is checked before anything runs. Outputs are written into a
+staging directory inside DIR and moved into place only when all of them are
+complete, so a failed or interrupted run leaves no partial files. Exit codes:
+0 done, 2 bad input (one line on stderr naming what is wrong; a scenario file
+that fails validation lists every problem), 1 an unexpected failure while
+running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence, TextIO
+
+import numpy as np
+
+import ehservo
+from ehservo import figures, report
+from ehservo.metrics import METRIC_KEYS, tracking_metrics
+from ehservo.scenarios import CASES, toml_literal
+
+try:  # Python >= 3.11
+    import tomllib as _toml
+except ModuleNotFoundError:  # pragma: no cover - older Pythons with tomli installed
+    try:
+        import tomli as _toml  # type: ignore[no-redef]
+    except ModuleNotFoundError:
+        _toml = None  # type: ignore[assignment]
+
+PROG = "ehservo"
+MAX_CSV_ROWS = 20000
+CSV_CHANNELS = (("x1_m", "x1_m"), ("e_m", "e_m"), ("u", "u"), ("rho_m", "rho_m"))
+
+
+class UsageError(Exception):
+    """Bad command-line input: reported as one line on stderr, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument as one line instead of usage + error."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+# -- input -------------------------------------------------------------------
+
+
+def parse_set(items: Sequence[str]) -> dict:
+    """`--set key=value` items as {dotted_key: value}, values parsed as TOML values."""
+    overrides: dict = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not text.strip():
+            raise UsageError(f"bad --set '{item}': expected key=value, e.g. --set simulation.duration_s=6.0")
+        if not re.fullmatch(r"[A-Za-z0-9_\-]+(\.[A-Za-z0-9_\-]+)*", key):
+            raise UsageError(f"bad --set '{item}': '{key}' is not a dotted key like controllers.C1.k1")
+        if _toml is None:  # pragma: no cover
+            raise UsageError("--set needs Python >= 3.11 (tomllib) or the tomli package")
+        try:
+            parsed = _toml.loads("v = " + text)
+        except _toml.TOMLDecodeError as exc:
+            raise UsageError(
+                f"bad --set '{item}': '{text}' is not a TOML value ({exc}); strings need quotes: key='\"text\"'"
+            ) from None
+        if set(parsed) != {"v"}:
+            raise UsageError(f"bad --set '{item}': '{text}' is more than one TOML value")
+        value = parsed["v"]
+        try:
+            toml_literal(value)
+        except TypeError:
+            raise UsageError(
+                f"bad --set '{item}': a {type(value).__name__} cannot override a scenario value "
+                "(use a number, boolean, string or list)"
+            ) from None
+        overrides[key] = value
+    return overrides
+
+
+def _load(source, overrides: Optional[dict] = None):
+    return ehservo.load_case(source, overrides or None)
+
+
+def _check_out_dir(out: str) -> Path:
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    return path
+
+
+def _check_controllers(config, requested: Optional[Sequence[str]]) -> list[str]:
+    keys = list(config.controller_keys)
+    if not requested:
+        return keys
+    chosen: list[str] = []
+    for key in requested:
+        if key not in keys:
+            raise UsageError(f"no controller '{key}' in {config.source} (it has {', '.join(keys)})")
+        if key not in chosen:
+            chosen.append(key)
+    return chosen
+
+
+# -- one scenario's run --------------------------------------------------------
+
+
+@dataclass
+class Job:
+    """One scenario to run: what it is called in outputs and which controllers run."""
+
+    config: Any
+    stem: str  # output file prefix: "case1", or the scenario's name
+    title: str  # figure and table title: "Case 1"
+    keys: list
+    case: Optional[int] = None
+    overrides: dict = field(default_factory=dict)
+
+
+def _safe_stem(name: str) -> str:
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._")
+    return stem or "scenario"
+
+
+def _json_value(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _json_override(value):
+    """An override as JSON: itself, or its TOML text where JSON has no such value (nan, inf)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return toml_literal(value)
+    if isinstance(value, list):
+        return [_json_override(v) for v in value]
+    return value
+
+
+def controller_record(result, config) -> dict:
+    """caseN.json's entry of one controller: its label, then the metrics."""
+    metrics = tracking_metrics(result, config)
+    record = {"label": result.label}
+    record.update({k: _json_value(metrics[k]) for k in METRIC_KEYS})
+    return record
+
+
+def write_traces_csv(path: Path, job: Job, results: dict) -> int:
+    """Decimated traces: t, x1d once, then per controller x1, e, u, rho. Returns the stride."""
+    longest = max((np.asarray(r.trace) for r in results.values()), key=len)
+    rows = longest.shape[0]
+    stride = max(1, math.ceil(rows / MAX_CSV_ROWS))
+    idx = np.arange(0, rows, stride)
+    columns = [figures.channel(longest, "t_s")[idx], figures.channel(longest, "x1d_m")[idx]]
+    names = ["t_s", "x1d_m"]
+    for key, r in results.items():
+        tr = np.asarray(r.trace)
+        for channel, suffix in CSV_CHANNELS:
+            col = np.full(idx.size, np.nan)
+            have = idx < tr.shape[0]
+            col[have] = figures.channel(tr, channel)[idx[have]]
+            columns.append(col)
+            names.append(f"{key}_{suffix}")
+    period = float(job.config.controller_period_s)
+    header = [
+        f"ehservo traces of {job.config.name} ({job.config.source})",
+        f"decimated: one row per {stride} controller sample{'s' if stride > 1 else ''} "
+        f"(h = {period:g} s, so a row every {stride * period:g} s); rows are picked, not averaged",
+        "x1d_m desired position (m); per controller: x1_m position, e_m = x1 - x1d true error (m), "
+        "u command, rho_m funnel (m; nan without a funnel); nan after a diverged run ends",
+    ]
+    with open(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write("".join(f"# {line}\n" for line in header))
+        f.write(",".join(names) + "\n")
+        np.savetxt(f, np.column_stack(columns), delimiter=",", fmt="%.8g")
+    return stride
+
+
+def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
+    """Runs every controller of `job`, printing its table row by row; writes its files into `staging`."""
+    config = job.config
+    labels = [config.label(k) for k in job.keys]
+    heading = config.description if config.description.startswith(job.title) else f"{job.title}: {config.description}"
+    out.write(f"\n{heading}\n  scenario {config.source}\n")
+    if job.overrides:
+        out.write("  overrides " + ", ".join(f"{k}={toml_literal(v)}" for k, v in job.overrides.items()) + "\n")
+    out.write(report.table_header(job.keys, labels) + "\n")
+    out.flush()
+    results: dict = {}
+    records: dict = {}
+    for key, label in zip(job.keys, labels):
+        result = ehservo.simulate(config, key)
+        results[key] = result
+        records[key] = controller_record(result, config)
+        out.write(report.table_row(key, label, records[key], job.keys, labels) + "\n")
+        out.flush()
+
+    document: dict = {"case": job.case} if job.case is not None else {
+        "scenario": config.name, "source": config.source,
+        "overrides": {k: _json_override(v) for k, v in job.overrides.items()},
+    }
+    document["controllers"] = records
+    json_name, csv_name = f"{job.stem}.json", f"{job.stem}_traces.csv"
+    with open(staging / json_name, "w", encoding="utf-8") as f:
+        json.dump(document, f, indent=2, allow_nan=False)
+        f.write("\n")
+    stride = write_traces_csv(staging / csv_name, job, results)
+    out.write("  drawing figures ...")
+    out.flush()
+    started = time.perf_counter()
+    pngs = figures.write_case_figures(config, results, staging, job.stem, job.title)
+    out.write(f" {len(pngs)} in {time.perf_counter() - started:.1f} s\n")
+    out.flush()
+    notes = []
+    diverged = [k for k, r in results.items() if r.diverged]
+    for k in diverged:
+        notes.append(f"{k} diverged at t = {results[k].diverged_at_s:g} s; its metrics use the rows before.")
+    if job.overrides:
+        notes.append("Overrides: " + ", ".join(f"`{k} = {toml_literal(v)}`" for k, v in job.overrides.items()))
+    notes.append(f"Trace CSV: one row per {stride} controller sample{'s' if stride > 1 else ''}.")
+    return report.Section(title=job.title, controllers=records, description=config.description,
+                          source=str(config.source), notes=notes, figures=[p.name for p in pngs],
+                          data_files=[json_name, csv_name])
+
+
+def run_jobs(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO) -> list[Path]:
+    """Runs the jobs into a staging directory, then moves every file into out_dir."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".ehservo-staging-", dir=out_dir))
+    try:
+        sections = [run_job(job, staging, out) for job in jobs]
+        report.write_summary(staging, sections, name=summary_name)
+        written = []
+        for f in sorted(staging.iterdir()):
+            target = out_dir / f.name
+            os.replace(f, target)
+            written.append(target)
+        return written
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+# -- commands ------------------------------------------------------------------
+
+
+def cmd_reproduce(args, out: TextIO) -> int:
+    out_dir = _check_out_dir(args.out)
+    cases = list(CASES) if args.case == "all" else [int(args.case)]
+    jobs = []
+    for n in cases:
+        config = _load(n)
+        jobs.append(Job(config=config, stem=f"case{n}", title=f"Case {n}", keys=list(config.controller_keys), case=n))
+    return _execute(jobs, out_dir, "summary.md", out)
+
+
+def cmd_simulate(args, out: TextIO) -> int:
+    overrides = parse_set(args.set)
+    out_dir = _check_out_dir(args.out)
+    path = Path(args.config)
+    if not path.exists():
+        raise UsageError(f"scenario file not found: {args.config}")
+    if not path.is_file():
+        raise UsageError(f"scenario path is not a file: {args.config}")
+    config = _load(path, overrides)
+    keys = _check_controllers(config, args.controller)
+    stem = _safe_stem(config.name)
+    job = Job(config=config, stem=stem, title=config.name, keys=keys, overrides=overrides)
+    return _execute([job], out_dir, f"{stem}_summary.md", out)
+
+
+def _execute(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO) -> int:
+    started = time.perf_counter()
+    written = run_jobs(jobs, out_dir, summary_name, out)
+    out.write(f"\nwrote {len(written)} files to {out_dir} in {time.perf_counter() - started:.1f} s\n")
+    out.flush()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Position control of a valve-controlled asymmetric hydraulic cylinder: "
+                     "simulations, metrics, tables and figures.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    rep = sub.add_parser("reproduce", help="run the paper's cases and write tables, traces and figures",
+                         description="Runs every controller of the shipped Case 1-3 scenarios and writes "
+                         "DIR/caseN.json, DIR/caseN_traces.csv, DIR/caseN_*.png and DIR/summary.md.")
+    rep.add_argument("--case", required=True, choices=[str(c) for c in CASES] + ["all"],
+                     help="which case of the paper (or all)")
+    rep.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    rep.set_defaults(func=cmd_reproduce)
+
+    sim = sub.add_parser("simulate", help="run any scenario file",
+                         description="Runs a scenario file and writes DIR/<name>.json, DIR/<name>_traces.csv, "
+                         "DIR/<name>_*.png and DIR/<name>_summary.md, <name> being the scenario's name.")
+    sim.add_argument("config", metavar="CONFIG.toml", help="scenario file (see firmware_config/cases/)")
+    sim.add_argument("--controller", action="append", metavar="KEY",
+                     help="controller key to run, e.g. C1 (repeatable; default: all of the file)")
+    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a value before validation, e.g. --set controllers.C1.k1=20.0 "
+                     "(TOML value syntax; repeatable)")
+    sim.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    sim.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def _print_config_error(exc: BaseException, err: TextIO) -> None:
+    issues = list(getattr(exc, "issues", []) or [])
+    if not issues:
+        err.write(f"{PROG}: error: {exc}\n")
+        return
+    err.write(f"{PROG}: error: the scenario has {len(issues)} problem{'s' if len(issues) != 1 else ''}:\n")
+    for file, key, message in issues:
+        err.write(f"  {file}: {key}: {message}\n")
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of the ``ehservo`` script and ``python -m ehservo``; returns the exit code."""
+    out, err = sys.stdout, sys.stderr
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args, out)
+    except UsageError as exc:
+        err.write(f"{PROG}: error: {exc}\n")
+        return 2
+    except ehservo.ConfigError as exc:
+        _print_config_error(exc, err)
+        return 2
+    except KeyboardInterrupt:
+        err.write(f"{PROG}: interrupted; nothing was written\n")
+        return 130
+    except OSError as exc:
+        err.write(f"{PROG}: error: {exc}\n")
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

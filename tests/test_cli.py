@@ -1,0 +1,199 @@
+"""The ehservo command line: reproduce's outputs, simulate --set, and bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ehservo
+from ehservo import cli, report
+from ehservo.metrics import METRIC_KEYS
+
+CASE1 = str(ehservo.case_path(1))
+CASE2 = str(ehservo.case_path(2))
+
+
+def read_csv(path):
+    """(comment lines, column names, data) of a traces CSV."""
+    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    comments = [line for line in lines if line.startswith("#")]
+    names = lines[len(comments)].split(",")
+    data = np.genfromtxt(path, delimiter=",", comments="#", skip_header=len(comments) + 1)
+    return comments, names, np.atleast_2d(data)
+
+
+@pytest.fixture(scope="module")
+def case2_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro")
+    capture = tmp_path_factory.mktemp("stdout") / "stdout.txt"
+    saved = sys.stdout
+    with open(capture, "w", encoding="utf-8") as f:
+        sys.stdout = f
+        try:
+            code = cli.main(["reproduce", "--case", "2", "--out", str(out)])
+        finally:
+            sys.stdout = saved
+    return code, out, capture.read_text(encoding="utf-8")
+
+
+def test_reproduce_case2_json_schema(case2_run):
+    code, out, _ = case2_run
+    assert code == 0
+    config = ehservo.load_case(2)
+    doc = json.loads((out / "case2.json").read_text(encoding="utf-8"))
+    assert list(doc) == ["case", "controllers"]
+    assert doc["case"] == 2
+    assert list(doc["controllers"]) == list(config.controller_keys)
+    for key, record in doc["controllers"].items():
+        assert list(record) == ["label", *METRIC_KEYS]
+        assert record["label"] == config.label(key)
+        assert record["diverged"] is False
+        for metric in METRIC_KEYS[:7]:
+            assert isinstance(record[metric], float)
+        assert record["funnel_violation_share"] is None or 0.0 <= record["funnel_violation_share"] <= 1.0
+        assert record["settle_time_s"] is None or 0.0 <= record["settle_time_s"] <= config.duration_s
+    assert doc["controllers"]["C1"]["label"] == "PPNARC"
+    assert doc["controllers"]["PID"]["funnel_violation_share"] is None
+
+
+def test_reproduce_case2_files(case2_run):
+    _, out, stdout = case2_run
+    names = sorted(p.name for p in out.iterdir())
+    for suffix in ("tracking", "error", "control", "estimates", "networks"):
+        assert f"case2_{suffix}.png" in names
+    assert "case2_noise.png" not in names  # Case 2 has no sensor noise
+    assert not [n for n in names if n.startswith(".")]  # no staging left behind
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    comments, columns, data = read_csv(out / "case2_traces.csv")
+    keys = ehservo.load_case(2).controller_keys
+    assert columns == ["t_s", "x1d_m"] + [f"{k}_{c}" for k in keys for c in ("x1_m", "e_m", "u", "rho_m")]
+    assert data.shape[1] == len(columns)
+    assert data.shape[0] <= cli.MAX_CSV_ROWS
+    assert any("one row per 5 controller samples" in c for c in comments)
+    assert np.all(np.diff(data[:, 0]) > 0)
+    assert np.isnan(data[:, columns.index("PID_rho_m")]).all()
+
+    summary = (out / "summary.md").read_text(encoding="utf-8")
+    assert "## Case 2" in summary and "(case2_error.png)" in summary
+    assert "| C1 | PPNARC |" in summary
+    # the printed table: a header and one row per controller
+    for key in keys:
+        assert any(line.startswith(f"{key} ") for line in stdout.splitlines())
+    assert "max|e|" in stdout
+
+
+def test_table_formatting():
+    metrics = {"label": "PPNARC", "max_abs_e": 1.2345e-5, "mean_e": -2e-7, "mean_abs_e": 1e-6, "rms_e": 2e-6,
+               "std_e": 2e-6, "max_abs_u": 1.5, "rms_u": 0.5, "funnel_violation_share": None,
+               "settle_time_s": None, "diverged": True}
+    table = report.format_table({"C1": metrics}, title="Case 9")
+    lines = table.splitlines()
+    assert lines[0] == "Case 9"
+    assert "1.23e-05" in lines[-1] and "-2.00e-07" in lines[-1] and "n/a" in lines[-1]
+    assert lines[-1].endswith("DIVERGED")
+    assert len({len(lines[1]), len(lines[3])}) == 1  # titles and rule line up
+
+
+def test_simulate_with_set(tmp_path, capsys):
+    out = tmp_path / "sim"
+    code = cli.main(["simulate", CASE2, "--controller", "C1", "--out", str(out),
+                     "--set", "simulation.duration_s=6.0", "--set", "metrics.window_s=2.0",
+                     "--set", "controllers.C1.k1=60.0"])
+    assert code == 0
+    assert "overrides simulation.duration_s=6.0" in capsys.readouterr().out
+    doc = json.loads((out / "case2.json").read_text(encoding="utf-8"))
+    assert doc["overrides"] == {"simulation.duration_s": 6.0, "metrics.window_s": 2.0, "controllers.C1.k1": 60.0}
+    assert list(doc["controllers"]) == ["C1"]
+    _, columns, data = read_csv(out / "case2_traces.csv")
+    assert columns[:2] == ["t_s", "x1d_m"] and len(columns) == 6
+    # 6 s at 1e-4 s: 60000 samples, every 3rd kept
+    assert data.shape[0] == 20000
+    assert 5.99 < data[-1, 0] < 6.0
+    assert (out / "case2_summary.md").exists() and (out / "case2_estimates.png").exists()
+
+
+BAD_INPUT = [
+    (["reproduce", "--case", "4"], "argument --case: invalid choice"),
+    (["reproduce", "--case", "one"], "'one'"),
+    (["simulate", "MISSING"], "scenario file not found"),
+    (["simulate", CASE1, "--controller", "C9"], "no controller 'C9'"),
+    (["simulate", CASE1, "--set", "simulation.duration_s"], "bad --set 'simulation.duration_s'"),
+    (["simulate", CASE1, "--set", "simulation.duration_s=abc"], "is not a TOML value"),
+    (["simulate", CASE1, "--set", "=1.0"], "bad --set '=1.0'"),
+    (["simulate", CASE1, "--set", "simulation.duration_s={a = 1}"], "cannot override"),
+    (["simulate", CASE1, "--set", "simulation.bogus_s=1.0"], "simulation.bogus_s"),
+    (["simulate", CASE1, "--set", "simulation.duration_s=-1.0"], "simulation.duration_s"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUT, ids=[" ".join(a[2:] or a) for a, _ in BAD_INPUT])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, argv, message):
+    out = tmp_path / "out"
+    argv = [str(tmp_path / "missing.toml") if a == "MISSING" else a for a in argv]
+    code = cli.main(argv + ["--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 2
+    assert message in captured.err
+    assert captured.err.startswith("ehservo: error: ")
+    assert captured.out == ""
+    assert not out.exists()
+
+
+def test_usage_errors_are_one_line(tmp_path, capsys):
+    for argv in (["reproduce", "--case", "4", "--out", str(tmp_path)], ["reproduce"], [],
+                 ["simulate", str(tmp_path / "none.toml"), "--out", str(tmp_path)]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1, err
+
+
+def test_config_error_lists_every_issue(tmp_path, capsys):
+    text = Path(CASE1).read_text(encoding="utf-8")
+    broken = text.replace("k1 = 18.0", "k1 = -18.0").replace("rho0_m = 0.01", "rho0_m = -0.01")
+    assert broken != text
+    path = tmp_path / "broken.toml"
+    path.write_text(broken, encoding="utf-8")
+    code = cli.main(["simulate", str(path), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2
+    issues = [line for line in err.splitlines() if line.startswith("  ")]
+    assert any("controllers.C1.k1" in line for line in issues)
+    assert any("rho0_m" in line for line in issues)
+    assert err.splitlines()[0] == f"ehservo: error: the scenario has {len(issues)} problems:"
+    assert not (tmp_path / "out").exists()
+
+
+def test_out_is_a_file(tmp_path, capsys):
+    target = tmp_path / "file"
+    target.write_text("keep", encoding="utf-8")
+    assert cli.main(["reproduce", "--case", "1", "--out", str(target)]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    assert target.read_text(encoding="utf-8") == "keep"
+
+
+def test_failure_while_running_leaves_no_files(tmp_path, monkeypatch, capsys):
+    def broken(*args, **kwargs):
+        raise RuntimeError("figure failed")
+
+    monkeypatch.setattr(cli.figures, "write_case_figures", broken)
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="figure failed"):
+        cli.main(["simulate", CASE2, "--controller", "PID", "--out", str(out)])
+    capsys.readouterr()
+    assert list(out.iterdir()) == []
+
+
+def test_python_dash_m(tmp_path):
+    bad = subprocess.run([sys.executable, "-m", "ehservo", "reproduce", "--case", "7", "--out", str(tmp_path)],
+                         capture_output=True, text=True, check=False)
+    assert bad.returncode == 2
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ehservo: error: argument --case: invalid choice")
+    assert "'7'" in lines[0] and "all" in lines[0]
+    ok = subprocess.run([sys.executable, "-m", "ehservo", "--help"], capture_output=True, text=True, check=False)
+    assert ok.returncode == 0 and "reproduce" in ok.stdout and "simulate" in ok.stdout
