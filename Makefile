@@ -6,9 +6,11 @@ OUT ?= out
 setup:
 	bash scripts/setup.sh
 
-# The main job: the paper's Cases 1-3, tables, JSON, CSV and figures in $(OUT)/.
+# The main job: the paper's Cases 1-3 (tables, JSON, CSV, figures) and the
+# studies beyond the paper, all in $(OUT)/.
 reproduce: setup
 	.venv/bin/ehservo reproduce --case all --out $(OUT)
+	.venv/bin/ehservo study --out $(OUT)
 
 # Every test: the C++ unit tests under ctest, then the Python suite.
 test: setup test-cpp test-python

@@ -179,3 +179,13 @@ def test_realistic_rig_example_runs_clean():
     e = window_errors(config, result)
     rho_inf = config.to_dict()["controllers"]["C1"]["performance"]["rho_inf_m"]
     assert np.max(np.abs(e)) < rho_inf
+
+
+def test_study_command_writes_its_tables(tmp_path):
+    from ehservo.cli import main
+
+    assert main(["study", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "study.md").read_text()
+    for heading in ("Funnel-violation share", "What the networks add", "Initial estimates", "Sampled-loop margin"):
+        assert heading in text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.json", "study.md"]

@@ -282,6 +282,16 @@ def cmd_simulate(args, out: TextIO) -> int:
     return _execute([job], out_dir, f"{stem}_summary.md", out)
 
 
+def cmd_study(args, out: TextIO) -> int:
+    from ehservo import study
+
+    out_dir = _check_out_dir(args.out)
+    started = time.perf_counter()
+    study.run_all(out_dir, out)
+    out.write(f"wrote {out_dir / 'study.md'} and study.json in {time.perf_counter() - started:.1f} s\n")
+    return 0
+
+
 def _execute(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO) -> int:
     started = time.perf_counter()
     written = run_jobs(jobs, out_dir, summary_name, out)
@@ -315,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
                      "(TOML value syntax; repeatable)")
     sim.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     sim.set_defaults(func=cmd_simulate)
+
+    stu = sub.add_parser("study", help="the studies beyond the paper (funnel, networks, θ̂(0), period margin)",
+                         description="Writes DIR/study.json and DIR/study.md: the funnel-violation share of both "
+                         "error transformations, what the networks add over PPARC, the effect of projecting "
+                         "θ̂(0), and the largest clean controller period of every controller.")
+    stu.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    stu.set_defaults(func=cmd_study)
     return parser
 
 

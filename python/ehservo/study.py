@@ -16,6 +16,7 @@ Each study is a function returning plain data; ``run_all`` writes
 from __future__ import annotations
 
 import json
+import os
 import tomllib
 from pathlib import Path
 from typing import Callable, TextIO
@@ -173,6 +174,9 @@ def run_all(out_dir: Path, log: TextIO) -> dict:
     for name, fn in STUDIES.items():
         print(f"study: {name} …", file=log, flush=True)
         study[name] = fn()
-    (out_dir / "study.json").write_text(json.dumps(study, indent=2) + "\n")
-    (out_dir / "study.md").write_text(_markdown(study))
+    # Written under temporary names and renamed, so a failure leaves no half file.
+    for name, text in (("study.json", json.dumps(study, indent=2) + "\n"), ("study.md", _markdown(study))):
+        partial = out_dir / f".{name}.partial"
+        partial.write_text(text)
+        os.replace(partial, out_dir / name)
     return study
