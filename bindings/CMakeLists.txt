@@ -5,7 +5,8 @@ pybind11_add_module(_core MODULE
   module.cpp
   bind_plant.cpp
   bind_controllers.cpp
-  bind_sim.cpp)
+  bind_sim.cpp
+  bind_can.cpp)
 target_link_libraries(_core PRIVATE ehservo::config)
 install(TARGETS _core DESTINATION ehservo)
 # The shipped scenarios travel with the package (ehservo.case_path finds them).

@@ -17,9 +17,29 @@ namespace py = pybind11;
 void bind_plant(py::module_& m);
 void bind_controllers(py::module_& m);
 void bind_sim(py::module_& m);
+void bind_can(py::module_& m);
 
 // A loaded scenario, or ConfigError with every issue.
 const CaseConfig& config_of(const py::object& config);
+
+// The same field list as the loader (visit), written into nested dicts.
+struct DictWriter {
+  py::dict out;
+
+  template <class T>
+  void operator()(const char* key, T& value) {
+    if constexpr (std::is_enum_v<T>)
+      out[key] = detail::enum_name(value);
+    else
+      out[key] = value;
+  }
+  template <class S>
+  void section(const char* key, S& value) {
+    DictWriter sub;
+    value.visit(sub);
+    out[key] = sub.out;
+  }
+};
 
 Reference reference_from(const Vector4& r);
 Measurement measurement_from(const Vector4& y);

@@ -27,25 +27,6 @@ py::handle config_error_type() {
   throw py::error_already_set();
 }
 
-// The same field list as the loader (visit), written into nested dicts.
-struct DictWriter {
-  py::dict out;
-
-  template <class T>
-  void operator()(const char* key, T& value) {
-    if constexpr (std::is_enum_v<T>)
-      out[key] = detail::enum_name(value);
-    else
-      out[key] = value;
-  }
-  template <class S>
-  void section(const char* key, S& value) {
-    DictWriter sub;
-    value.visit(sub);
-    out[key] = sub.out;
-  }
-};
-
 py::dict to_dict(const CaseConfig& c) {
   CaseConfig copy = c;  // visit() takes non-const references
   DictWriter w;

@@ -8,4 +8,5 @@ PYBIND11_MODULE(_core, m) {
   ehservo::python::bind_sim(m);
   ehservo::python::bind_plant(m);
   ehservo::python::bind_controllers(m);
+  ehservo::python::bind_can(m);
 }

@@ -1,0 +1,175 @@
+#include "bind.hpp"
+#include "ehservo/controller_node.hpp"
+
+namespace ehservo::python {
+namespace {
+
+CanFrame frame_from(std::uint32_t id, const py::bytes& data, bool error, bool remote, bool extended,
+                    std::optional<int> dlc) {
+  const std::string d = data;
+  if (d.size() > 8) throw py::value_error("a classic CAN frame carries at most 8 data bytes, got " + std::to_string(d.size()));
+  const int n = dlc.value_or(static_cast<int>(d.size()));
+  if (n < 0 || n > 8) throw py::value_error("dlc must lie in [0, 8], got " + std::to_string(n));
+  if (!extended && !error && id > 0x7FF) throw py::value_error("an 11-bit identifier must be <= 0x7FF");
+  CanFrame f;
+  f.id = id;
+  f.dlc = static_cast<std::uint8_t>(n);
+  f.error = error;
+  f.remote = remote;
+  f.extended = extended;
+  for (std::size_t i = 0; i < d.size(); ++i) f.data[i] = static_cast<std::uint8_t>(d[i]);
+  return f;
+}
+
+py::bytes frame_data(const CanFrame& f) {
+  return py::bytes(reinterpret_cast<const char*>(f.data.data()), f.remote ? 0 : f.dlc);
+}
+
+py::list frames_list(const NodeFrames& frames) {
+  py::list out;
+  for (const CanFrame& f : frames) out.append(f);
+  return out;
+}
+
+const char* phase_name(NodePhase p) {
+  switch (p) {
+    case NodePhase::kStartup: return "startup";
+    case NodePhase::kEnabling: return "enabling";
+    case NodePhase::kRunning: return "running";
+    default: return "safe";
+  }
+}
+
+[[noreturn]] void raise_rig_error(const std::vector<ConfigIssue>& issues) {
+  std::string message = std::to_string(issues.size()) + (issues.size() == 1 ? " problem" : " problems") + ":";
+  py::list list;
+  for (const ConfigIssue& i : issues) {
+    message += "\n  " + i.str();
+    list.append(py::make_tuple(i.file, i.key, i.message));
+  }
+  py::object type = py::module_::import("ehservo._core").attr("ConfigError");
+  py::object exc = type(message);
+  exc.attr("issues") = list;
+  PyErr_SetObject(type.ptr(), exc.ptr());
+  throw py::error_already_set();
+}
+
+}  // namespace
+
+void bind_can(py::module_& m) {
+  py::class_<CanFrame>(m, "CanFrame", "A classic CAN frame: 11- or 29-bit id, up to 8 data bytes.")
+      .def(py::init(&frame_from), py::arg("id"), py::arg("data") = py::bytes(), py::arg("error") = false,
+           py::arg("remote") = false, py::arg("extended") = false, py::arg("dlc") = py::none())
+      .def_readonly("id", &CanFrame::id)
+      .def_property_readonly("dlc", [](const CanFrame& f) { return int(f.dlc); })
+      .def_property_readonly("data", &frame_data)
+      .def_readonly("error", &CanFrame::error)
+      .def_readonly("remote", &CanFrame::remote)
+      .def_readonly("extended", &CanFrame::extended)
+      .def("__repr__", [](const CanFrame& f) {
+        char buf[64];
+        std::snprintf(buf, sizeof buf, "CanFrame(id=0x%03X, dlc=%d%s)", f.id, f.dlc, f.error ? ", error" : "");
+        std::string s = buf;
+        return s;
+      });
+
+  py::class_<RigConfig>(m, "RigConfig", "A validated rig: the CANopen network and the scenario it runs.")
+      .def_readonly("source", &RigConfig::source)
+      .def_readonly("name", &RigConfig::name)
+      .def_readonly("controller", &RigConfig::controller)
+      .def_readonly("scenario", &RigConfig::scenario)
+      .def_property_readonly("predicted_bus_load", [](const RigConfig& r) { return predicted_bus_load(r.can); },
+                             "Worst-case bus load of one control period (SYNC, RPDO, TPDOs, heartbeats).")
+      .def(
+          "can_map",
+          [](const RigConfig& r) {
+            CanMap copy = r.can;
+            DictWriter w;
+            copy.visit(w);
+            return w.out;
+          },
+          "The CANopen network, as nested dicts in file order.");
+
+  m.def(
+      "load_rig",
+      [](const std::string& path, const ConfigOverrides& scenario_overrides) {
+        RigLoadResult r = load_rig_file(path, scenario_overrides);
+        if (!r.issues.empty()) raise_rig_error(r.issues);
+        return *r.config;
+      },
+      py::arg("path"), py::arg("scenario_overrides") = ConfigOverrides{},
+      "Loads and validates a rig file and its scenario. Raises ConfigError listing every problem.");
+
+  m.attr("NODE_FAULTS") = [] {
+    py::list names;
+    for (const char* n : kNodeFaultNames) names.append(n);
+    return py::tuple(names);
+  }();
+
+  py::class_<ControllerNode>(m, "ControllerNode",
+                             "The controller as a CANopen NMT master and SYNC producer (controller_node.hpp).")
+      .def(py::init<const RigConfig&>(), py::arg("rig"))
+      .def("start", &ControllerNode::start, py::arg("t_s"), "Arms every timer at t_s and starts over.")
+      .def("receive", &ControllerNode::receive, py::arg("frame"), py::arg("t_s"), "Consumes one received frame.")
+      .def(
+          "tick",
+          [](ControllerNode& n, Scalar t) {
+            NodeFrames out;
+            n.tick(t, out);
+            return frames_list(out);
+          },
+          py::arg("t_s"), "One SYNC period: returns the frames to send, in order.")
+      .def(
+          "safe_state",
+          [](ControllerNode& n) {
+            NodeFrames out;
+            n.safe_state(out);
+            return frames_list(out);
+          },
+          "The frames that leave the valve safe (setpoint 0, control word DISABLED).")
+      .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"), "Explicit reset of latched faults.")
+      .def_property_readonly("phase", [](const ControllerNode& n) { return phase_name(n.phase()); })
+      .def_property_readonly("faults",
+                             [](const ControllerNode& n) {
+                               py::list names;
+                               for (int i = 0; i < kNodeFaultCount; ++i)
+                                 if (n.faults() & (1u << i)) names.append(kNodeFaultNames[i]);
+                               return names;
+                             })
+      .def_property_readonly("counters",
+                             [](const ControllerNode& n) {
+                               const NodeCounters& c = n.counters();
+                               py::dict d;
+                               d["received"] = c.received;
+                               d["sent"] = c.sent;
+                               d["dropped"] = c.dropped;
+                               d["malformed"] = c.malformed;
+                               d["unknown"] = c.unknown;
+                               d["error_frames"] = c.error_frames;
+                               d["emcy_sent"] = c.emcy_sent;
+                               d["faults"] = c.faults;
+                               d["syncs"] = c.syncs;
+                               d["resets"] = c.resets;
+                               py::dict per;
+                               for (int i = 0; i < kNodeFaultCount; ++i) per[kNodeFaultNames[i]] = c.fault_counts[i];
+                               d["fault_counts"] = per;
+                               return d;
+                             })
+      .def_property_readonly("sample", [](const ControllerNode& n) {
+        const NodeSample& s = n.sample();
+        py::dict d;
+        d["t_s"] = s.t;
+        d["t_run_s"] = s.t_run;
+        d["x1d_m"] = s.reference.x;
+        d["x1_m"] = s.measurement.position_m;
+        d["x2_m_s"] = s.measurement.velocity_m_s;
+        d["p1_pa"] = s.measurement.p1_pa;
+        d["p2_pa"] = s.measurement.p2_pa;
+        d["u"] = s.u;
+        d["spool_actual"] = s.spool_actual;
+        d["valve"] = cia408::name(s.valve);
+        return d;
+      });
+}
+
+}  // namespace ehservo::python

@@ -1,0 +1,159 @@
+// The CANopen network of the rig: node ids, COB-IDs, PDO layouts, scalings,
+// the SYNC period and the fault thresholds. Plain data with one visit() each
+// (loaded and validated by config.hpp, firmware_config/rig/rig.toml).
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+#include "ehservo/types.hpp"
+
+namespace ehservo {
+
+enum class SignalEncoding : std::uint8_t { kInt16, kInt32, kReal32 };
+
+inline constexpr int encoded_size(SignalEncoding e) noexcept { return e == SignalEncoding::kInt16 ? 2 : 4; }
+
+// One process value inside a PDO: where it sits, how it is coded, what it
+// means in SI units (value = raw·scale + offset) and the range a healthy
+// sensor can report. A value outside the range, or NaN, is a fault.
+struct PdoSignal {
+  SignalEncoding encoding = SignalEncoding::kInt32;
+  int byte_offset = 0;
+  Scalar scale = 1.0;
+  Scalar offset = 0.0;
+  Scalar plausible_min = -1.0;
+  Scalar plausible_max = 1.0;
+
+  template <class V>
+  void visit(V& v) {
+    v("encoding", encoding);
+    v("byte_offset", byte_offset);
+    v("scale", scale);
+    v("offset", offset);
+    v("plausible_min", plausible_min);
+    v("plausible_max", plausible_max);
+  }
+
+  bool plausible(Scalar x) const noexcept { return std::isfinite(x) && x >= plausible_min && x <= plausible_max; }
+};
+
+// Every device heartbeats at 0x700 + node_id and is started by NMT.
+struct DeviceParams {
+  int node_id = 0;
+  int tpdo_cob_id = 0;  // the device's TPDO1, sent on SYNC
+  int tpdo_dlc = 0;
+  Scalar heartbeat_period_s = 0.05;   // what the device produces (its 0x1017), for the rig
+  Scalar heartbeat_timeout_s = 0.15;  // what the controller tolerates (its 0x1016)
+
+  template <class V>
+  void visit(V& v) {
+    v("node_id", node_id);
+    v("tpdo_cob_id", tpdo_cob_id);
+    v("tpdo_dlc", tpdo_dlc);
+    v("heartbeat_period_s", heartbeat_period_s);
+    v("heartbeat_timeout_s", heartbeat_timeout_s);
+  }
+};
+
+// The CiA 408 valve: RPDO1 = control word 0x6040 (UINT16) + spool setpoint
+// 0x6300.1 (INT16) at bytes 0-3; TPDO1 = status word 0x6041 + actual spool
+// 0x6301.1 at bytes 0-3.
+struct ValveParams {
+  DeviceParams device;
+  int rpdo_cob_id = 0;
+  Scalar full_scale_command = 10.0;  // u at 16384 counts (100 %)
+  Scalar plausible_spool_max = 1.05;  // |actual| ≤ this × full scale
+
+  template <class V>
+  void visit(V& v) {
+    device.visit(v);
+    v("rpdo_cob_id", rpdo_cob_id);
+    v("full_scale_command", full_scale_command);
+    v("plausible_spool_max", plausible_spool_max);
+  }
+};
+
+struct PositionSensorParams {
+  DeviceParams device;
+  PdoSignal position;  // m
+  PdoSignal velocity;  // m/s
+
+  template <class V>
+  void visit(V& v) {
+    device.visit(v);
+    v.section("position", position);
+    v.section("velocity", velocity);
+  }
+};
+
+struct PressureSensorParams {
+  DeviceParams device;
+  PdoSignal pressure;  // Pa
+
+  template <class V>
+  void visit(V& v) {
+    device.visit(v);
+    v.section("pressure", pressure);
+  }
+};
+
+struct BusParams {
+  int controller_node_id = 1;        // the NMT master's own id: its EMCY and heartbeat
+  Scalar bitrate_bit_s = 1e6;
+  Scalar sync_period_s = 1e-3;       // one SYNC, one control period
+  int stale_sync_periods = 3;        // sensor data older than this many SYNCs is a fault
+  Scalar enable_timeout_s = 2.0;     // NMT start to valve ACTIVE, or it is a fault
+  Scalar heartbeat_period_s = 0.05;  // the controller's own heartbeat
+  Scalar max_bus_load = 0.6;         // predicted worst-case load must stay below
+
+  template <class V>
+  void visit(V& v) {
+    v("controller_node_id", controller_node_id);
+    v("bitrate_bit_s", bitrate_bit_s);
+    v("sync_period_s", sync_period_s);
+    v("stale_sync_periods", stale_sync_periods);
+    v("enable_timeout_s", enable_timeout_s);
+    v("heartbeat_period_s", heartbeat_period_s);
+    v("max_bus_load", max_bus_load);
+  }
+};
+
+struct CanMap {
+  BusParams bus;
+  ValveParams valve;
+  PositionSensorParams position_sensor;
+  PressureSensorParams pressure_p1;
+  PressureSensorParams pressure_p2;
+
+  template <class V>
+  void visit(V& v) {
+    v.section("bus", bus);
+    v.section("valve", valve);
+    v.section("position_sensor", position_sensor);
+    v.section("pressure_p1", pressure_p1);
+    v.section("pressure_p2", pressure_p2);
+  }
+};
+
+// Worst-case length of a classic base-format data frame, in bits: 47 bits
+// of frame, 8 per data byte, and the most stuff bits the 34 + 8·dlc
+// stuffable bits can take (one per four after the first).
+inline constexpr int worst_case_frame_bits(int dlc) noexcept { return 47 + 8 * dlc + (34 + 8 * dlc - 1) / 4; }
+
+// Bus load of one control period, worst case: SYNC, the valve RPDO and the
+// four TPDOs answering the SYNC (heartbeats add < 0.5 % and are included).
+inline Scalar predicted_bus_load(const CanMap& m) noexcept {
+  const Scalar per_period = worst_case_frame_bits(0) + 2 * worst_case_frame_bits(4) +
+                            worst_case_frame_bits(m.position_sensor.device.tpdo_dlc) +
+                            worst_case_frame_bits(m.pressure_p1.device.tpdo_dlc) +
+                            worst_case_frame_bits(m.pressure_p2.device.tpdo_dlc);
+  const Scalar heartbeats = worst_case_frame_bits(1) * (1 / m.bus.heartbeat_period_s +
+                                                        1 / m.valve.device.heartbeat_period_s +
+                                                        1 / m.position_sensor.device.heartbeat_period_s +
+                                                        1 / m.pressure_p1.device.heartbeat_period_s +
+                                                        1 / m.pressure_p2.device.heartbeat_period_s);
+  return (per_period / m.bus.sync_period_s + heartbeats) / m.bus.bitrate_bit_s;
+}
+
+}  // namespace ehservo
