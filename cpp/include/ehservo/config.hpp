@@ -398,6 +398,9 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   v.positive("simulation.controller_period_s", c.simulation.controller_period_s);
   if (c.simulation.plant_substeps < 1)
     v.fail("simulation.plant_substeps", std::to_string(c.simulation.plant_substeps) + " must be >= 1");
+  if (c.simulation.input_delay_periods < 0 || c.simulation.input_delay_periods > kMaxInputDelayPeriods)
+    v.fail("simulation.input_delay_periods", std::to_string(c.simulation.input_delay_periods) + " must lie in [0, " +
+                                                 std::to_string(kMaxInputDelayPeriods) + "]");
   if (c.simulation.controller_period_s > 0 && c.simulation.duration_s / c.simulation.controller_period_s > 1e8)
     v.fail("simulation.duration_s", "more than 1e8 samples: the trace would not fit in memory");
   v.positive("metrics.window_s", c.metrics.window_s);

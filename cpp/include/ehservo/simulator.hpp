@@ -3,7 +3,8 @@
 // At each sample t_k = k·h (h the controller period; t_k by multiplication,
 // never by accumulation) the sensor is read, the controller computes u_k, a
 // trace row is written, and the plant is integrated over [t_k, t_k + h] by
-// `plant_substeps` classic RK4 steps with u_k held (zero-order hold). The
+// `plant_substeps` classic RK4 steps with u_{k−d} held (zero-order hold; d =
+// input_delay_periods, u = 0 before the first command arrives). The
 // controller advances its own states inside update() (each controller
 // documents how). Nothing depends on wall time or on threads, so the same
 // inputs give bit-identical traces.
@@ -18,16 +19,23 @@
 
 namespace ehservo {
 
+inline constexpr int kMaxInputDelayPeriods = 8;
+
 struct SimulationParams {
   Scalar duration_s = 10.0;
   Scalar controller_period_s = 1e-4;
   int plant_substeps = 2;
+  // Whole controller periods between computing u and applying it: 0 for the
+  // paper's loop; 1 models the CANopen loop, where the u computed from the
+  // samples of one SYNC reaches the valve with the next.
+  int input_delay_periods = 0;
 
   template <class V>
   void visit(V& v) {
     v("duration_s", duration_s);
     v("controller_period_s", controller_period_s);
     v("plant_substeps", plant_substeps);
+    v("input_delay_periods", input_delay_periods);
   }
 
   Eigen::Index samples() const noexcept {
@@ -96,6 +104,8 @@ void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const 
   const Eigen::Index n = trace.data.rows();
   PositionSensor sensor(plant.params().position_noise);
   PlantState s = initial;
+  Scalar pending[kMaxInputDelayPeriods + 1] = {};  // u_k … u_{k−d}, a ring by k mod (d + 1)
+  const int slots = sim.input_delay_periods + 1;
   controller.reset();
   trace.rows_written = 0;
   trace.diverged = false;
@@ -119,8 +129,10 @@ void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const 
     row[kVelocity] = s.velocity();
     row[kPressure1] = s.p1();
     row[kPressure2] = s.p2();
+    pending[k % slots] = u;
+    const Scalar applied = k >= sim.input_delay_periods ? pending[(k - sim.input_delay_periods) % slots] : 0;
     row[kCommand] = u;
-    row[kValveInput] = plant.valve_input(u);
+    row[kValveInput] = plant.valve_input(applied);
     row[kError] = s.position() - r.x;  // the true error, not the measured one
     row[kRho] = d.rho;
     row[kZ1] = d.z1;
@@ -142,7 +154,7 @@ void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const 
       trace.diverged_at_s = t;
       return;
     }
-    for (int i = 0; i < sim.plant_substeps; ++i) plant.step_rk4(s, u, t + i * hs, hs);
+    for (int i = 0; i < sim.plant_substeps; ++i) plant.step_rk4(s, applied, t + i * hs, hs);
   }
 }
 
