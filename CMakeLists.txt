@@ -3,6 +3,7 @@ project(ehservo VERSION 0.1.0 LANGUAGES CXX)
 
 option(EHSERVO_BUILD_TESTS "Build the C++ unit tests (doctest, ctest)" ON)
 option(EHSERVO_BUILD_PYTHON "Build the pybind11 module ehservo._core" OFF)
+option(EHSERVO_BUILD_RT "Build the real-time executable ehservo-rt (Linux)" ON)
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 
@@ -21,6 +22,16 @@ add_library(ehservo::config ALIAS ehservo_config)
 target_include_directories(ehservo_config SYSTEM INTERFACE ${EHSERVO_TOMLPLUSPLUS_INCLUDE_DIR})
 target_compile_definitions(ehservo_config INTERFACE TOML_HEADER_ONLY=1 TOML_ENABLE_FORMATTERS=0)
 target_link_libraries(ehservo_config INTERFACE ehservo::ehservo)
+
+if(EHSERVO_BUILD_RT)
+  add_executable(ehservo-rt apps/ehservo_rt.cpp)
+  target_link_libraries(ehservo-rt PRIVATE ehservo::config)
+  target_compile_options(ehservo-rt PRIVATE -Wall -Wextra)
+  if(DEFINED SKBUILD_SCRIPTS_DIR)
+    # pip install . puts ehservo-rt on the environment's PATH next to ehservo.
+    install(TARGETS ehservo-rt DESTINATION ${SKBUILD_SCRIPTS_DIR})
+  endif()
+endif()
 
 if(EHSERVO_BUILD_TESTS)
   enable_testing()

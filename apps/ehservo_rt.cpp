@@ -1,0 +1,292 @@
+// ehservo-rt: the controller in a fixed-period real-time loop.
+//
+//   ehservo-rt --config RIG.toml --can IFACE [--duration S] [--log FILE] [--require-rt] [--priority N]
+//   ehservo-rt --config RIG.toml --sim [--duration S] [--log FILE] [--require-rt] [--priority N]
+//
+// With --can: the ControllerNode on a SocketCAN raw socket (NMT master, SYNC
+// producer, the valve RPDO from the sensor TPDOs). With --sim: the plant
+// in-process instead of the bus (software in the loop), the same controller.
+// Each period: read → update → write, then clock_nanosleep to the next
+// absolute deadline. Setup (parsing, socket, buffers, mlockall, SCHED_FIFO)
+// happens before the loop; the loop allocates nothing. Telemetry goes to a
+// preallocated buffer and is written as CSV after the loop. SIGINT/SIGTERM
+// end the loop; the safe-state frames are sent before exit.
+#include <csignal>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "ehservo/controller_node.hpp"
+#include "ehservo/position_sensor.hpp"
+#include "ehservo/realtime_loop.hpp"
+#include "ehservo/socketcan_transport.hpp"
+
+namespace {
+
+volatile std::sig_atomic_t g_stop = 0;
+void on_signal(int) { g_stop = 1; }
+
+constexpr int kExitUsage = 2;
+constexpr int kExitNoRt = 3;
+
+struct Options {
+  std::string config;
+  std::string can;
+  std::string log;
+  double duration_s = 10.0;
+  bool sim = false;
+  bool require_rt = false;
+  int priority = 80;
+};
+
+[[noreturn]] void usage_error(const std::string& message) {
+  std::fprintf(stderr, "ehservo-rt: error: %s\n", message.c_str());
+  std::fprintf(stderr,
+               "usage: ehservo-rt --config RIG.toml (--can IFACE | --sim) [--duration S] [--log FILE] "
+               "[--require-rt] [--priority N]\n");
+  std::exit(kExitUsage);
+}
+
+double parse_number(const std::string& flag, const char* text) {
+  char* end = nullptr;
+  const double x = std::strtod(text, &end);
+  if (end == text || *end != '\0' || !(x == x)) usage_error(flag + " expects a number, got '" + text + "'");
+  return x;
+}
+
+Options parse(int argc, char** argv) {
+  Options o;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    auto value = [&](const char* flag) -> const char* {
+      if (i + 1 >= argc) usage_error(std::string(flag) + " needs a value");
+      return argv[++i];
+    };
+    if (a == "--config") o.config = value("--config");
+    else if (a == "--can") o.can = value("--can");
+    else if (a == "--log") o.log = value("--log");
+    else if (a == "--duration") o.duration_s = parse_number("--duration", value("--duration"));
+    else if (a == "--priority") o.priority = static_cast<int>(parse_number("--priority", value("--priority")));
+    else if (a == "--sim") o.sim = true;
+    else if (a == "--require-rt") o.require_rt = true;
+    else if (a == "-h" || a == "--help") {
+      std::printf("ehservo-rt --config RIG.toml (--can IFACE | --sim) [--duration S] [--log FILE] [--require-rt] "
+                  "[--priority N]\n");
+      std::exit(0);
+    } else
+      usage_error("unknown argument '" + a + "'");
+  }
+  if (o.config.empty()) usage_error("--config is required");
+  if (o.sim == !o.can.empty()) usage_error("give exactly one of --can IFACE and --sim");
+  if (!(o.duration_s > 0) || o.duration_s > 86400) usage_error("--duration must lie in (0, 86400] s");
+  if (o.priority < 1 || o.priority > 99) usage_error("--priority must lie in [1, 99]");
+  return o;
+}
+
+struct TelemetryRow {
+  double t, t_run, x1d, x1, x2, p1, p2, u, e, rho, z1, z2, z3, latency_us;
+  int phase, valve;
+  std::uint32_t faults;
+};
+
+const char* phase_name(ehservo::NodePhase p) {
+  switch (p) {
+    case ehservo::NodePhase::kStartup: return "startup";
+    case ehservo::NodePhase::kEnabling: return "enabling";
+    case ehservo::NodePhase::kRunning: return "running";
+    default: return "safe";
+  }
+}
+
+bool write_telemetry(const std::string& path, const std::vector<TelemetryRow>& rows, std::size_t n) {
+  const std::string partial = path + ".partial";
+  std::FILE* f = std::fopen(partial.c_str(), "w");
+  if (!f) return false;
+  std::fprintf(f, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,e_m,rho_m,z1,z2,z3,latency_us\n");
+  for (std::size_t i = 0; i < n; ++i) {
+    const TelemetryRow& r = rows[i];
+    std::fprintf(f, "%.6f,%.6f,%s,%s,%u,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t, r.t_run,
+                 phase_name(static_cast<ehservo::NodePhase>(r.phase)),
+                 ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)), r.faults, r.x1d, r.x1, r.x2,
+                 r.p1, r.p2, r.u, r.e, r.rho, r.z1, r.z2, r.z3, r.latency_us);
+  }
+  const bool ok = std::fclose(f) == 0;
+  return ok && std::rename(partial.c_str(), path.c_str()) == 0;
+}
+
+void print_latency(const ehservo::LatencyHistogram& h, const ehservo::PeriodicClock& clock, double period_us) {
+  std::printf("loop: %llu periods of %.0f us; wake-up latency p50 %.0f us, p99 %.0f us, p99.9 %.0f us, max %.1f us; "
+              "overruns %llu (skipped periods %llu)\n",
+              static_cast<unsigned long long>(h.count()), period_us, h.quantile_us(0.5), h.quantile_us(0.99),
+              h.quantile_us(0.999), h.max_us(), static_cast<unsigned long long>(clock.overruns()),
+              static_cast<unsigned long long>(clock.skipped_periods()));
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  using namespace ehservo;
+  const Options opt = parse(argc, argv);
+
+  RigLoadResult loaded = load_rig_file(opt.config);
+  if (!loaded.issues.empty()) {
+    std::fprintf(stderr, "ehservo-rt: error: %zu problem%s in the configuration:\n", loaded.issues.size(),
+                 loaded.issues.size() == 1 ? "" : "s");
+    for (const ConfigIssue& i : loaded.issues) std::fprintf(stderr, "  %s\n", i.str().c_str());
+    return kExitUsage;
+  }
+  const RigConfig& rig = *loaded.config;
+  const double period_s = rig.can.bus.sync_period_s;
+  const auto period_ns = static_cast<std::int64_t>(period_s * 1e9 + 0.5);
+  const auto periods = static_cast<std::size_t>(opt.duration_s / period_s + 0.5);
+
+  // Setup: everything that allocates or may fail happens here.
+  std::unique_ptr<SocketCanTransport> bus;
+  std::optional<ControllerNode> node;
+  if (!opt.sim) {
+    bus = std::make_unique<SocketCanTransport>();
+    std::vector<std::uint32_t> ids;
+    for (const DeviceParams* d : {&rig.can.valve.device, &rig.can.position_sensor.device, &rig.can.pressure_p1.device,
+                                  &rig.can.pressure_p2.device}) {
+      ids.push_back(static_cast<std::uint32_t>(d->tpdo_cob_id));
+      ids.push_back(canopen::heartbeat_cob_id(static_cast<std::uint8_t>(d->node_id)));
+    }
+    const std::string err = bus->open(opt.can, ids);
+    if (!err.empty()) {
+      std::fprintf(stderr, "ehservo-rt: error: %s\n", err.c_str());
+      return 1;
+    }
+    node.emplace(rig);
+  }
+  const ControllerSpec& spec = *rig.scenario.find(rig.controller);
+  AnyController controller = make_controller(rig.scenario, spec, period_s);
+  const AsymmetricCylinder plant = make_plant(rig.scenario);
+  PlantState state = rig.scenario.initial_state.plant_state();
+  PositionSensor sensor(rig.scenario.plant.position_noise);
+  const int substeps = std::max(1, static_cast<int>(rig.scenario.simulation.plant_substeps));
+  std::vector<TelemetryRow> telemetry(periods);
+  auto histogram = std::make_unique<LatencyHistogram>();
+
+  const std::string mem = lock_memory();
+  const std::string fifo = use_fifo_scheduler(opt.priority);
+  for (const std::string* why : {&mem, &fifo}) {
+    if (why->empty()) continue;
+    std::fprintf(stderr, "ehservo-rt: %s: %s\n", opt.require_rt ? "error" : "warning (running without it)",
+                 why->c_str());
+  }
+  if (opt.require_rt && !(mem.empty() && fifo.empty())) return kExitNoRt;
+  std::signal(SIGINT, on_signal);
+  std::signal(SIGTERM, on_signal);
+  std::printf("ehservo-rt: %s, controller %s (%s), %.0f us period, %s, predicted bus load %.1f %%\n",
+              rig.name.c_str(), spec.key.c_str(), spec.label.c_str(), period_s * 1e6,
+              opt.sim ? "plant in-process (--sim)" : ("SocketCAN " + opt.can).c_str(),
+              100 * predicted_bus_load(rig.can));
+  std::fflush(stdout);
+
+  // The loop: read → update → write → sleep to the next absolute deadline.
+  PeriodicClock clock(period_ns);
+  std::uint64_t bus_errors = 0, tx_busy = 0;
+  std::size_t k = 0;
+  NodeFrames out;
+  for (; k < periods && !g_stop; ++k) {
+    const std::int64_t late = clock.wait();
+    histogram->add(late);
+    const Scalar t = static_cast<Scalar>(k) * period_s;
+    TelemetryRow& row = telemetry[k];
+    row.t = t;
+    row.latency_us = static_cast<double>(late) / 1000.0;
+    if (node) {
+      CanFrame f;
+      TransportStatus st;
+      while ((st = bus->read(f)) == TransportStatus::kOk) node->receive(f, t);
+      if (st == TransportStatus::kError) ++bus_errors;
+      out.clear();
+      node->tick(t, out);
+      for (const CanFrame& frame : out) {
+        const TransportStatus w = bus->write(frame);
+        tx_busy += w == TransportStatus::kBusy;
+        bus_errors += w == TransportStatus::kError;
+      }
+      const NodeSample& s = node->sample();
+      const ControllerDiagnostics& d = node->diagnostics();
+      row.t_run = s.t_run;
+      row.x1d = s.reference.x;
+      row.x1 = s.measurement.position_m;
+      row.x2 = s.measurement.velocity_m_s;
+      row.p1 = s.measurement.p1_pa;
+      row.p2 = s.measurement.p2_pa;
+      row.u = s.u;
+      row.phase = static_cast<int>(node->phase());
+      row.valve = static_cast<int>(s.valve);
+      row.faults = node->faults();
+      row.e = s.measurement.position_m - s.reference.x;
+      row.rho = d.rho;
+      row.z1 = d.z1;
+      row.z2 = d.z2;
+      row.z3 = d.z3;
+    } else {
+      // read: sample the in-process plant; update: the controller; write: hold u over the period.
+      const Reference r = evaluate(rig.scenario.trajectory, t);
+      Measurement y;
+      y.position_m = sensor.measure(state.position(), t);
+      y.velocity_m_s = state.velocity();
+      y.p1_pa = state.p1();
+      y.p2_pa = state.p2();
+      const Scalar u = std::visit([&](auto& c) { return c.update(t, r, y); }, controller);
+      const ControllerDiagnostics& d = std::visit([](auto& c) -> const ControllerDiagnostics& { return c.diagnostics(); },
+                                                  controller);
+      for (int i = 0; i < substeps; ++i) plant.step_rk4(state, u, t + i * period_s / substeps, period_s / substeps);
+      row.t_run = t;
+      row.x1d = r.x;
+      row.x1 = y.position_m;
+      row.x2 = y.velocity_m_s;
+      row.p1 = y.p1_pa;
+      row.p2 = y.p2_pa;
+      row.u = u;
+      row.phase = static_cast<int>(NodePhase::kRunning);
+      row.valve = static_cast<int>(cia408::ValveState::kActive);
+      row.faults = 0;
+      row.e = state.position() - r.x;
+      row.rho = d.rho;
+      row.z1 = d.z1;
+      row.z2 = d.z2;
+      row.z3 = d.z3;
+    }
+  }
+
+  // Shutdown: the valve to its safe state first, then the report.
+  if (node) {
+    out.clear();
+    node->safe_state(out);
+    out.push(canopen::sync());
+    for (const CanFrame& frame : out) bus->write(frame);
+  }
+  std::printf("ehservo-rt: %s after %zu periods%s\n", g_stop ? "stopped by signal" : "done", k,
+              node ? ", safe-state frames sent" : "");
+  print_latency(*histogram, clock, period_s * 1e6);
+  if (node) {
+    const NodeCounters& c = node->counters();
+    std::printf("node: phase %s; received %llu, sent %llu, dropped %llu, tx busy %llu, malformed %llu, unknown %llu, "
+                "error frames %llu, transport errors %llu, EMCY %llu, faults %llu\n",
+                phase_name(node->phase()), static_cast<unsigned long long>(c.received),
+                static_cast<unsigned long long>(c.sent), static_cast<unsigned long long>(c.dropped),
+                static_cast<unsigned long long>(tx_busy), static_cast<unsigned long long>(c.malformed),
+                static_cast<unsigned long long>(c.unknown), static_cast<unsigned long long>(c.error_frames),
+                static_cast<unsigned long long>(bus_errors), static_cast<unsigned long long>(c.emcy_sent),
+                static_cast<unsigned long long>(c.faults));
+    for (int i = 0; i < kNodeFaultCount; ++i)
+      if (node->faults() & (1u << i)) std::printf("fault latched: %s\n", kNodeFaultNames[i]);
+  }
+  if (!opt.log.empty()) {
+    if (!write_telemetry(opt.log, telemetry, k)) {
+      std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry to %s: %s\n", opt.log.c_str(), std::strerror(errno));
+      return 1;
+    }
+    std::printf("telemetry: %zu rows written to %s\n", k, opt.log.c_str());
+  }
+  return 0;
+}

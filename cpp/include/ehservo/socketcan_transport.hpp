@@ -1,0 +1,90 @@
+// CanTransport on a Linux SocketCAN raw socket. Setup (open) may fail and
+// says why; read()/write() are non-blocking system calls, nothing else.
+#pragma once
+
+#include <fcntl.h>
+#include <linux/can.h>
+#include <linux/can/error.h>
+#include <linux/can/raw.h>
+#include <net/if.h>
+#include <sys/ioctl.h>
+#include <sys/socket.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "ehservo/can_transport.hpp"
+
+namespace ehservo {
+
+class SocketCanTransport final : public CanTransport {
+ public:
+  SocketCanTransport() = default;
+  SocketCanTransport(const SocketCanTransport&) = delete;
+  SocketCanTransport& operator=(const SocketCanTransport&) = delete;
+  ~SocketCanTransport() override {
+    if (fd_ >= 0) ::close(fd_);
+  }
+
+  // Opens `iface` with a receive filter of exactly `ids` (11-bit) plus error
+  // frames (bus-off, controller problems, bus errors). Returns an empty
+  // string on success, else what failed.
+  std::string open(const std::string& iface, const std::vector<std::uint32_t>& ids) {
+    fd_ = ::socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    if (fd_ < 0) return "socket(PF_CAN, SOCK_RAW, CAN_RAW): " + std::string(std::strerror(errno)) +
+                        " (does this kernel have CAN support?)";
+    if (iface.size() >= IFNAMSIZ) return "interface name too long: " + iface;
+    ifreq ifr{};
+    std::strncpy(ifr.ifr_name, iface.c_str(), IFNAMSIZ - 1);
+    if (::ioctl(fd_, SIOCGIFINDEX, &ifr) < 0) return "no CAN interface '" + iface + "': " + std::strerror(errno);
+    std::vector<can_filter> filters;
+    for (std::uint32_t id : ids) filters.push_back({id, CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG});
+    if (::setsockopt(fd_, SOL_CAN_RAW, CAN_RAW_FILTER, filters.data(),
+                     static_cast<socklen_t>(filters.size() * sizeof(can_filter))) < 0)
+      return "CAN_RAW_FILTER: " + std::string(std::strerror(errno));
+    const can_err_mask_t errors = CAN_ERR_BUSOFF | CAN_ERR_CRTL | CAN_ERR_BUSERROR | CAN_ERR_PROT;
+    if (::setsockopt(fd_, SOL_CAN_RAW, CAN_RAW_ERR_FILTER, &errors, sizeof errors) < 0)
+      return "CAN_RAW_ERR_FILTER: " + std::string(std::strerror(errno));
+    sockaddr_can addr{};
+    addr.can_family = AF_CAN;
+    addr.can_ifindex = ifr.ifr_ifindex;
+    if (::bind(fd_, reinterpret_cast<sockaddr*>(&addr), sizeof addr) < 0)
+      return "bind to " + iface + ": " + std::strerror(errno);
+    if (::fcntl(fd_, F_SETFL, O_NONBLOCK) < 0) return "O_NONBLOCK: " + std::string(std::strerror(errno));
+    return {};
+  }
+
+  TransportStatus read(CanFrame& out) noexcept override {
+    can_frame f;
+    const ssize_t n = ::recv(fd_, &f, sizeof f, MSG_DONTWAIT);
+    if (n < 0) return (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR) ? TransportStatus::kEmpty
+                                                                                    : TransportStatus::kError;
+    if (n != static_cast<ssize_t>(sizeof f)) return TransportStatus::kEmpty;
+    out = CanFrame{};
+    out.error = (f.can_id & CAN_ERR_FLAG) != 0;
+    out.extended = (f.can_id & CAN_EFF_FLAG) != 0;
+    out.remote = (f.can_id & CAN_RTR_FLAG) != 0;
+    out.id = f.can_id & (out.error ? CAN_ERR_MASK : (out.extended ? CAN_EFF_MASK : CAN_SFF_MASK));
+    out.dlc = f.can_dlc > 8 ? 8 : f.can_dlc;
+    std::memcpy(out.data.data(), f.data, 8);
+    return TransportStatus::kOk;
+  }
+
+  TransportStatus write(const CanFrame& in) noexcept override {
+    can_frame f{};
+    f.can_id = in.id | (in.extended ? CAN_EFF_FLAG : 0U) | (in.remote ? CAN_RTR_FLAG : 0U);
+    f.can_dlc = in.dlc;
+    std::memcpy(f.data, in.data.data(), 8);
+    const ssize_t n = ::send(fd_, &f, sizeof f, MSG_DONTWAIT);
+    if (n == static_cast<ssize_t>(sizeof f)) return TransportStatus::kOk;
+    return (errno == ENOBUFS || errno == EAGAIN) ? TransportStatus::kBusy : TransportStatus::kError;
+  }
+
+ private:
+  int fd_ = -1;
+};
+
+}  // namespace ehservo

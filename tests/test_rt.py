@@ -1,0 +1,81 @@
+"""ehservo-rt, the real-time executable: software-in-the-loop and its command line."""
+
+from __future__ import annotations
+
+import csv
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ehservo.scenarios import config_root
+
+# pip install . puts ehservo-rt next to the environment's python.
+RT = Path(sys.executable).with_name("ehservo-rt")
+RIG = config_root() / "rig" / "rig.toml"
+
+
+def rt(*args, **kwargs):
+    assert RT.exists(), f"{RT} is missing: pip install . must install ehservo-rt beside {sys.executable}"
+    return subprocess.run([str(RT), *map(str, args)], capture_output=True, text=True, timeout=120, **kwargs)
+
+
+def test_sim_loop_tracks_and_reports_its_timing(tmp_path):
+    log = tmp_path / "telemetry.csv"
+    run = rt("--config", RIG, "--sim", "--duration", 1.0, "--log", log)
+    assert run.returncode == 0, run.stderr
+    assert "wake-up latency p50" in run.stdout and "overruns" in run.stdout
+    with log.open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 1000
+    assert [r["t_s"] for r in rows[:2]] == ["0.000000", "0.001000"]
+    # The last half second: tracking inside the funnel's start width, the valve command in range.
+    tail = rows[500:]
+    assert max(abs(float(r["e_m"])) for r in tail) < 1e-3
+    assert max(abs(float(r["u"])) for r in rows) <= 10.0
+    assert not log.with_name(log.name + ".partial").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "--config is required"),
+        (["--config", RIG], "give exactly one of --can IFACE and --sim"),
+        (["--config", RIG, "--sim", "--can", "vcan0"], "give exactly one of --can IFACE and --sim"),
+        (["--config", RIG, "--sim", "--duration", "-1"], "--duration must lie in"),
+        (["--config", RIG, "--sim", "--duration", "abc"], "--duration expects a number"),
+        (["--config", RIG, "--sim", "--bogus"], "unknown argument '--bogus'"),
+        (["--config", RIG, "--sim", "--priority", "120"], "--priority must lie in [1, 99]"),
+    ],
+)
+def test_bad_arguments_exit_2_with_the_reason(args, message):
+    run = rt(*args)
+    assert run.returncode == 2
+    assert message in run.stderr
+
+
+def test_bad_config_lists_every_problem(tmp_path):
+    text = RIG.read_text().replace("node_id = 33", "node_id = 32").replace("stale_sync_periods = 3", "stale_sync_periods = 0")
+    bad = tmp_path / "rig.toml"
+    bad.write_text(text.replace('scenario = "scenario.toml"', f'scenario = "{RIG.parent / "scenario.toml"}"'))
+    run = rt("--config", bad, "--sim")
+    assert run.returncode == 2
+    assert "pressure_p1.node_id: node id 32 already used by position_sensor.node_id" in run.stderr
+    assert "bus.stale_sync_periods: 0 must be >= 1" in run.stderr
+
+
+def _host_has_can() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(_host_has_can(), reason="this host has CAN; the VM tests cover the bus")
+def test_can_mode_without_kernel_support_says_why():
+    run = rt("--config", RIG, "--can", "vcan0", "--duration", 0.1)
+    assert run.returncode == 1
+    assert "does this kernel have CAN support?" in run.stderr
