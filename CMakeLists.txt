@@ -4,6 +4,7 @@ project(ehservo VERSION 0.1.0 LANGUAGES CXX)
 option(EHSERVO_BUILD_TESTS "Build the C++ unit tests (doctest, ctest)" ON)
 option(EHSERVO_BUILD_PYTHON "Build the pybind11 module ehservo._core" OFF)
 option(EHSERVO_BUILD_RT "Build the real-time executable ehservo-rt (Linux)" ON)
+option(EHSERVO_BUILD_FUZZ "Build the libFuzzer targets (needs clang)" OFF)
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 
@@ -31,6 +32,15 @@ if(EHSERVO_BUILD_RT)
     # pip install . puts ehservo-rt on the environment's PATH next to ehservo.
     install(TARGETS ehservo-rt DESTINATION ${SKBUILD_SCRIPTS_DIR})
   endif()
+endif()
+
+if(EHSERVO_BUILD_FUZZ)
+  add_executable(fuzz_controller_node cpp/fuzz/fuzz_controller_node.cpp)
+  target_link_libraries(fuzz_controller_node PRIVATE ehservo::config)
+  target_compile_definitions(fuzz_controller_node PRIVATE
+    EHSERVO_RIG_FILE="${PROJECT_SOURCE_DIR}/firmware_config/rig/rig.toml")
+  target_compile_options(fuzz_controller_node PRIVATE -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all)
+  target_link_options(fuzz_controller_node PRIVATE -fsanitize=fuzzer,address,undefined)
 endif()
 
 if(EHSERVO_BUILD_TESTS)

@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-python setup
+.PHONY: reproduce test test-cpp test-fuzz test-python setup
 
 OUT ?= out
 
@@ -12,13 +12,22 @@ reproduce: setup
 	.venv/bin/ehservo reproduce --case all --out $(OUT)
 	.venv/bin/ehservo study --out $(OUT)
 
-# Every test: the C++ unit tests under ctest, then the Python suite.
-test: setup test-cpp test-python
+# Every test: the C++ unit tests under ctest, the bounded fuzz run, then the Python suite.
+test: setup test-cpp test-fuzz test-python
 
 test-cpp:
 	cmake -S . -B build/cpp -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON >/dev/null
 	cmake --build build/cpp
 	ctest --test-dir build/cpp --output-on-failure
+
+# libFuzzer on the controller node's frame handling, bounded and seeded: the
+# corpus in cpp/fuzz/corpus is the seed, new inputs go to build/fuzz/corpus.
+test-fuzz:
+	CC=clang CXX=clang++ cmake -S . -B build/fuzz -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo \
+	  -DEHSERVO_BUILD_TESTS=OFF -DEHSERVO_BUILD_RT=OFF -DEHSERVO_BUILD_FUZZ=ON >/dev/null
+	cmake --build build/fuzz
+	rm -rf build/fuzz/corpus && mkdir -p build/fuzz/corpus
+	build/fuzz/fuzz_controller_node -runs=200000 -seed=1 -print_final_stats=1 build/fuzz/corpus cpp/fuzz/corpus
 
 test-python:
 	.venv/bin/python -m pytest
