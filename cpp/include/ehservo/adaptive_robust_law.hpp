@@ -61,6 +61,8 @@ struct NetworkParams {
   Network2::Vector rate_w2 = Network2::Vector::Constant(10.0);  // Γ_W2 diagonal
   Network1::Vector initial_w1 = Network1::Vector::Constant(0.05);
   Network2::Vector initial_w2 = Network2::Vector::Constant(0.05);
+  Scalar weight_limit_w1 = 10.0;   // |ŵ1_j| ≤ this, m/s²
+  Scalar weight_limit_w2 = 100.0;  // |ŵ2_j| ≤ this, m/s³
 
   template <class V>
   void visit(V& v) {
@@ -70,6 +72,8 @@ struct NetworkParams {
     v("rate_w2", rate_w2);
     v("initial_w1", initial_w1);
     v("initial_w2", initial_w2);
+    v("weight_limit_w1", weight_limit_w1);
+    v("weight_limit_w2", weight_limit_w2);
   }
 };
 
@@ -120,8 +124,10 @@ class AdaptiveEstimates {
         theta_(theta0_),
         adaptation_(g.adaptation),
         networks_(g.networks),
-        nn1_(g.network.activation, g.network.input_bound, g.network.rate_w1, g.network.initial_w1),
-        nn2_(g.network.activation, g.network.input_bound, g.network.rate_w2, g.network.initial_w2) {}
+        nn1_(g.network.activation, g.network.input_bound, g.network.rate_w1, g.network.initial_w1,
+             g.network.weight_limit_w1),
+        nn2_(g.network.activation, g.network.input_bound, g.network.rate_w2, g.network.initial_w2,
+             g.network.weight_limit_w2) {}
 
   void reset() noexcept {
     theta_ = theta0_;

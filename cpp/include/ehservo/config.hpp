@@ -390,6 +390,8 @@ inline void validate_arc(Validator& v, const std::string& k, const AdaptiveRobus
   v.positive(k + ".network.input_bound", g.network.input_bound);
   v.non_negative(k + ".network.rate_w1", g.network.rate_w1);
   v.non_negative(k + ".network.rate_w2", g.network.rate_w2);
+  v.positive(k + ".network.weight_limit_w1", g.network.weight_limit_w1);
+  v.positive(k + ".network.weight_limit_w2", g.network.weight_limit_w2);
 }
 
 inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {

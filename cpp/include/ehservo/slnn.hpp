@@ -60,14 +60,17 @@ class SingleHiddenLayerNetwork {
   using Vector = Eigen::Matrix<Scalar, N, 1>;
 
   // The adapting error is the last input of X (z2 for N = 6, z3 for N = 7),
-  // so its bound is the last bound.
+  // so its bound is the last bound. Each weight is kept in [−limit, limit]:
+  // (20) alone integrates without bound, yet φ2, φ3 of (37), (43) assume a
+  // bounded W̃; the limit is the discontinuous projection (13) applied to Ŵ.
   SingleHiddenLayerNetwork(const ModifiedSigmoid& h, const NetworkInputBound& bound, const Vector& rate,
-                           const Vector& initial_weights) noexcept
+                           const Vector& initial_weights, Scalar weight_limit) noexcept
       : h_(h),
         scale_(bound.template head<N>().cwiseInverse()),
         rate_(rate * scale_[N - 1]),
-        w0_(initial_weights),
-        w_(initial_weights) {}
+        limit_(weight_limit),
+        w0_(initial_weights.cwiseMax(-weight_limit).cwiseMin(weight_limit)),
+        w_(w0_) {}
 
   void reset() noexcept { w_ = w0_; }
 
@@ -92,8 +95,10 @@ class SingleHiddenLayerNetwork {
     return rate_.cwiseProduct(hidden_out) * z;
   }
 
-  // One forward-Euler step of (20) with π = h(X̄)·z/B_z.
-  void adapt(const Vector& hidden_out, Scalar z, Scalar h_step) noexcept { w_ += h_step * weight_rate(hidden_out, z); }
+  // One forward-Euler step of (20) with π = h(X̄)·z/B_z, then the limit.
+  void adapt(const Vector& hidden_out, Scalar z, Scalar h_step) noexcept {
+    w_ = (w_ + h_step * weight_rate(hidden_out, z)).cwiseMax(-limit_).cwiseMin(limit_);
+  }
 
   const Vector& weights() const noexcept { return w_; }
 
@@ -101,6 +106,7 @@ class SingleHiddenLayerNetwork {
   ModifiedSigmoid h_;
   Vector scale_;
   Vector rate_;
+  Scalar limit_;
   Vector w0_;
   Vector w_;
 };
