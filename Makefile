@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-fuzz test-python setup
+.PHONY: reproduce test test-cpp test-fuzz test-python vm-prepare setup
 
 OUT ?= out
 
@@ -13,7 +13,12 @@ reproduce: setup
 	.venv/bin/ehservo study --out $(OUT)
 
 # Every test: the C++ unit tests under ctest, the bounded fuzz run, then the Python suite.
-test: setup test-cpp test-fuzz test-python
+test: setup vm-prepare test-cpp test-fuzz test-python
+
+# The CAN tests run in a QEMU VM with Debian's kernel (this kernel has no CAN):
+# qemu, the kernel and the initramfs, fetched and built once into ~/.cache.
+vm-prepare:
+	python3 tools/vcan_vm.py --prepare
 
 test-cpp:
 	cmake -S . -B build/cpp -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON >/dev/null
