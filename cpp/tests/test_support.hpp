@@ -1,0 +1,48 @@
+// Helpers shared by the tests.
+#pragma once
+
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <random>
+
+// |a − b| ≤ tol, printing both values on failure.
+#define CHECK_NEAR(a, b, tol)                                             \
+  do {                                                                    \
+    const double check_near_a_ = (a), check_near_b_ = (b);                \
+    INFO(#a " = ", check_near_a_, ", " #b " = ", check_near_b_);          \
+    CHECK(std::abs(check_near_a_ - check_near_b_) <= (tol));              \
+  } while (0)
+
+namespace ehservo_test {
+
+// Approx with a purely relative tolerance: |a − b| ≤ rel·max(|a|, |b|).
+// (doctest's default adds an absolute scale of 1, meaningless for values
+// such as 1e-4 m.)
+// (The scale is the smallest normal double, not 0, so that 0 matches 0.)
+inline doctest::Approx rel(double expected, double tolerance) {
+  return doctest::Approx(expected).epsilon(tolerance).scale(std::numeric_limits<double>::min());
+}
+
+// A seeded generator whose numbers are the same on every standard library
+// (std::mt19937_64 is specified bit for bit, the std:: distributions are
+// not, so the mapping to reals is written out).
+class SeededUniform {
+ public:
+  explicit SeededUniform(std::uint64_t seed) : rng_(seed) {}
+
+  // Uniform in [0, 1).
+  double unit() { return static_cast<double>(rng_() >> 11) * 0x1.0p-53; }
+  double uniform(double lo, double hi) { return lo + (hi - lo) * unit(); }
+  // Log-uniform in [lo, hi], both > 0.
+  double log_uniform(double lo, double hi) { return std::exp(uniform(std::log(lo), std::log(hi))); }
+  // 0, 1, …, n − 1, each equally likely (n small).
+  int index(int n) { return static_cast<int>(unit() * n); }
+
+ private:
+  std::mt19937_64 rng_;
+};
+
+}  // namespace ehservo_test
