@@ -572,13 +572,10 @@ inline LoadResult load_case_text(const std::string& text, const std::string& fil
   CaseConfig c;
   c.source = file;
   TomlReader r(root, "", file, out.issues);
-  std::int64_t version = 0;
-  if (const toml::node* v = root.get("schema_version"); v && v->is_integer())
-    version = v->as_integer()->get();
-  else
+  if (const toml::node* v = root.get("schema_version"); !v || !v->is_integer())
     r.error("schema_version", v ? "expected an integer" : "missing key");
-  if (version != 0 && version != kSchemaVersion)
-    r.error("schema_version", std::to_string(version) + " is not supported; this build reads " +
+  else if (v->as_integer()->get() != kSchemaVersion)
+    r.error("schema_version", std::to_string(v->as_integer()->get()) + " is not supported; this build reads " +
                                   std::to_string(kSchemaVersion));
   r("name", c.name);
   r("description", c.description);

@@ -14,6 +14,8 @@
 #include <cstdint>
 
 #include "ehservo/asymmetric_cylinder.hpp"
+#include "ehservo/controller_diagnostics.hpp"
+#include "ehservo/cylinder_model.hpp"
 #include "ehservo/position_sensor.hpp"
 #include "ehservo/reference_trajectory.hpp"
 
