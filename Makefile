@@ -32,7 +32,9 @@ test-fuzz:
 	  -DEHSERVO_BUILD_TESTS=OFF -DEHSERVO_BUILD_RT=OFF -DEHSERVO_BUILD_FUZZ=ON >/dev/null
 	cmake --build build/fuzz
 	rm -rf build/fuzz/corpus && mkdir -p build/fuzz/corpus
-	build/fuzz/fuzz_controller_node -runs=200000 -seed=1 -print_final_stats=1 build/fuzz/corpus cpp/fuzz/corpus
+	build/fuzz/fuzz_controller_node -runs=200000 -seed=1 -print_final_stats=1 build/fuzz/corpus cpp/fuzz/corpus \
+	  > build/fuzz/fuzz.log 2>&1 || { tail -60 build/fuzz/fuzz.log; exit 1; }
+	tail -7 build/fuzz/fuzz.log
 
 test-python:
 	.venv/bin/python -m pytest
