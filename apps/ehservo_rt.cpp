@@ -31,6 +31,7 @@ volatile std::sig_atomic_t g_stop = 0;
 void on_signal(int) { g_stop = 1; }
 
 constexpr int kExitUsage = 2;
+constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
 constexpr int kExitNoRt = 3;
 
 struct Options {
@@ -189,27 +190,37 @@ int main(int argc, char** argv) {
 
   // The loop: read → update → write → sleep to the next absolute deadline.
   PeriodicClock clock(period_ns);
-  std::uint64_t bus_errors = 0, tx_busy = 0;
+  std::uint64_t bus_errors = 0, tx_busy = 0, read_limit_hits = 0;
   std::size_t k = 0;
   NodeFrames out;
   for (; k < periods && !g_stop; ++k) {
     const std::int64_t late = clock.wait();
     histogram->add(late);
-    const Scalar t = static_cast<Scalar>(k) * period_s;
+    // Time counts the periods an overrun skipped, so timeouts see a stall.
+    const Scalar t = static_cast<Scalar>(clock.elapsed_periods() - 1) * period_s;
     TelemetryRow& row = telemetry[k];
     row.t = t;
     row.latency_us = static_cast<double>(late) / 1000.0;
     if (node) {
+      // A bounded read: a babbling node cannot hold the loop; what is left
+      // waits for the next period (and shows as stale data if it persists).
       CanFrame f;
-      TransportStatus st;
-      while ((st = bus->read(f)) == TransportStatus::kOk) node->receive(f, t);
+      TransportStatus st = TransportStatus::kEmpty;
+      int reads = 0;
+      while (reads < kMaxReadsPerPeriod && (st = bus->read(f)) == TransportStatus::kOk) {
+        node->receive(f, t);
+        ++reads;
+      }
+      read_limit_hits += reads == kMaxReadsPerPeriod;
       if (st == TransportStatus::kError) ++bus_errors;
       out.clear();
       node->tick(t, out);
       for (const CanFrame& frame : out) {
         const TransportStatus w = bus->write(frame);
+        if (w == TransportStatus::kOk) continue;
         tx_busy += w == TransportStatus::kBusy;
         bus_errors += w == TransportStatus::kError;
+        node->transport_failed();  // a lost valve command is a fault, not a statistic
       }
       const NodeSample& s = node->sample();
       const ControllerDiagnostics& d = node->diagnostics();
@@ -270,11 +281,12 @@ int main(int argc, char** argv) {
   print_latency(*histogram, clock, period_s * 1e6);
   if (node) {
     const NodeCounters& c = node->counters();
-    std::printf("node: phase %s; received %llu, sent %llu, dropped %llu, tx busy %llu, malformed %llu, unknown %llu, "
-                "error frames %llu, transport errors %llu, EMCY %llu, faults %llu\n",
+    std::printf("node: phase %s; received %llu, sent %llu, dropped %llu, tx busy %llu, read limit hit %llu, "
+                "malformed %llu, unknown %llu, error frames %llu, transport errors %llu, EMCY %llu, faults %llu\n",
                 phase_name(node->phase()), static_cast<unsigned long long>(c.received),
                 static_cast<unsigned long long>(c.sent), static_cast<unsigned long long>(c.dropped),
-                static_cast<unsigned long long>(tx_busy), static_cast<unsigned long long>(c.malformed),
+                static_cast<unsigned long long>(tx_busy), static_cast<unsigned long long>(read_limit_hits),
+                static_cast<unsigned long long>(c.malformed),
                 static_cast<unsigned long long>(c.unknown), static_cast<unsigned long long>(c.error_frames),
                 static_cast<unsigned long long>(bus_errors), static_cast<unsigned long long>(c.emcy_sent),
                 static_cast<unsigned long long>(c.faults));

@@ -100,6 +100,9 @@ void bind_can(py::module_& m) {
       py::arg("path"), py::arg("scenario_overrides") = ConfigOverrides{},
       "Loads and validates a rig file and its scenario. Raises ConfigError listing every problem.");
 
+  m.def("spool_counts", &cia408::spool_counts, py::arg("u"), py::arg("full_scale"),
+        "The valve's spool setpoint 0x6300.1 for command u: INT16, 16384 = 100 % = full_scale, clamped to ±100 %.");
+
   m.attr("NODE_FAULTS") = [] {
     py::list names;
     for (const char* n : kNodeFaultNames) names.append(n);

@@ -6,8 +6,8 @@
 // bit 3: extended id. ids are masked to 11 (or 29) bits, the dlc to 0..15 as a
 // raw DLC field can carry. The node must never crash, read out of bounds or
 // overflow (ASan/UBSan), and must keep its safety invariant: once a fault is
-// latched, every valve RPDO it sends is the safe state (control word
-// DISABLED, setpoint 0) until reset.
+// latched, every tick sends exactly one valve RPDO and it is the safe state
+// (control word DISABLED, setpoint 0) until reset; no frame is ever dropped.
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -63,13 +63,17 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
       out.clear();
       node.tick(t, out);
       require(out.size() <= 8, "at most 8 frames per tick");
+      require(node.counters().dropped == 0, "no frame is ever dropped");
       if (faulted || node.faults() != 0) {
         require(node.phase() == NodePhase::kSafe, "a latched fault puts the node in the safe phase");
+        int rpdos = 0;
         for (const CanFrame& o : out) {
           if (o.id != static_cast<std::uint32_t>(g_rig->can.valve.rpdo_cob_id)) continue;
+          ++rpdos;
           require(canopen::get_u16(o, 0) == cia408::kCommandDisabled && canopen::get_i16(o, 2) == 0,
                   "the valve RPDO is the safe state while a fault is latched");
         }
+        require(rpdos == 1, "every tick with a fault latched sends exactly one safe valve RPDO");
       }
       t += period;
     }

@@ -92,13 +92,15 @@ inline constexpr const char* name(ValveState s) noexcept {
 }
 
 // Spool setpoint 0x6300: INT16, 16384 = 100 % = a full command of
-// `full_scale` (in units of u). Saturates instead of wrapping.
+// `full_scale` (in units of u). Clamped to ±100 %: the INT16 range would
+// reach 200 %. A non-finite u commands the centre.
 inline constexpr Scalar kPercentFullScaleCounts = 16384.0;
 
 inline std::int16_t spool_counts(Scalar u, Scalar full_scale) noexcept {
   if (!std::isfinite(u)) return 0;
   const Scalar c = std::round(u / full_scale * kPercentFullScaleCounts);
-  return static_cast<std::int16_t>(c > 32767 ? 32767 : (c < -32768 ? -32768 : c));
+  return static_cast<std::int16_t>(c > kPercentFullScaleCounts ? kPercentFullScaleCounts
+                                                                : (c < -kPercentFullScaleCounts ? -kPercentFullScaleCounts : c));
 }
 
 inline Scalar spool_value(std::int16_t counts, Scalar full_scale) noexcept {

@@ -7,18 +7,24 @@
 //
 // Sequence. tick 0 sends NMT "start all". While enabling, each tick walks the
 // valve's CiA 408 state machine up one step (DISABLED → HOLD → ACTIVE) as its
-// status word confirms the last; once ACTIVE the node runs: each tick it
-// computes u from the newest sensor TPDOs, sends the valve RPDO, then SYNC
-// (so the rig applies u on that SYNC and answers with the next samples).
+// status word confirms the last, resetting a valve fault with a rising edge
+// of R. The node runs only once the valve is ACTIVE and every device has sent
+// a PDO since enabling began; then each tick it computes u from the newest
+// sensor TPDOs, sends the valve RPDO, then SYNC (so the rig applies u on that
+// SYNC and answers with the next samples).
 //
 // Faults latch until reset_faults(): a heartbeat missing past its timeout
-// (timers armed at start, so a device that never speaks is caught), sensor
+// (timers armed at start, so a device that never speaks is caught), device
 // data older than stale_sync_periods SYNCs, a value out of its plausible range
-// or NaN, the valve reporting a fault state, a CAN error frame or bus-off, and
-// the valve not reaching ACTIVE within enable_timeout_s. On a fault the node
-// sends one EMCY and from then on the safe state every tick: spool setpoint 0
-// with the control word DISABLED. Malformed or unknown frames are counted and
-// ignored.
+// or NaN, the valve leaving ACTIVE or reporting a fault state while running,
+// an undecodable valve status, a CAN error frame or bus-off, a frame the
+// transport could not send, and the valve not running within
+// enable_timeout_s. From the tick a fault latches on, the node sends the safe
+// state every tick, first in the tick's frames: spool setpoint 0 with the
+// control word DISABLED. Each fault is reported once by EMCY (in the next
+// ticks if more faults latch at once than a tick has room for) and counted.
+// Malformed or unknown frames are counted and ignored. A reset starts over
+// from NMT start, forgetting every received value.
 #pragma once
 
 #include <cstdint>
@@ -54,14 +60,17 @@ enum NodeFault : std::uint32_t {
   kFaultBusError = 1u << 14,
   kFaultBusOff = 1u << 15,
   kFaultEnableTimeout = 1u << 16,
+  kFaultValveNotActive = 1u << 17,  // left ACTIVE while running, or an undecodable status word
+  kFaultTransport = 1u << 18,       // a frame could not be sent
 };
-inline constexpr int kNodeFaultCount = 17;
+inline constexpr int kNodeFaultCount = 19;
 
 inline constexpr const char* kNodeFaultNames[kNodeFaultCount] = {
     "heartbeat_valve",      "heartbeat_position",   "heartbeat_p1",    "heartbeat_p2",     "stale_valve",
     "stale_position",       "stale_p1",             "stale_p2",        "implausible_position",
     "implausible_velocity", "implausible_p1",       "implausible_p2",  "implausible_spool",
-    "valve_fault",          "bus_error",            "bus_off",         "enable_timeout"};
+    "valve_fault",          "bus_error",            "bus_off",         "enable_timeout",   "valve_not_active",
+    "transport"};
 
 // EMCY error codes (CiA 301 table 21) of each fault, by bit.
 inline constexpr std::uint16_t kNodeFaultEmcyCodes[kNodeFaultCount] = {
@@ -70,7 +79,9 @@ inline constexpr std::uint16_t kNodeFaultEmcyCodes[kNodeFaultCount] = {
     0xFF01, 0xFF01, 0xFF01, 0xFF01, 0xFF01,  // manufacturer: implausible value
     0xFF02,                          // manufacturer: valve fault state
     0x8120, 0x8140,                  // CAN error passive / bus-off
-    0xFF03};                         // manufacturer: enable timeout
+    0xFF03,                          // manufacturer: enable timeout
+    0xFF02,                          // manufacturer: valve state
+    0x8110};                         // CAN overrun: a frame was not sent
 
 struct NodeCounters {
   std::uint64_t received = 0;
@@ -80,7 +91,7 @@ struct NodeCounters {
   std::uint64_t unknown = 0;      // a COB-ID the node does not consume
   std::uint64_t error_frames = 0;
   std::uint64_t emcy_sent = 0;
-  std::uint64_t faults = 0;       // faults latched (one per distinct fault bit)
+  std::uint64_t faults = 0;       // faults latched (each bit once until a reset)
   std::uint64_t syncs = 0;
   std::uint64_t resets = 0;
   std::uint32_t fault_counts[kNodeFaultCount] = {};
@@ -97,7 +108,8 @@ struct NodeSample {
   cia408::ValveState valve = cia408::ValveState::kNotReady;
 };
 
-using NodeFrames = FrameList<8>;
+inline constexpr std::size_t kNodeFramesCapacity = 8;
+using NodeFrames = FrameList<kNodeFramesCapacity>;
 
 class ControllerNode {
  public:
@@ -110,16 +122,10 @@ class ControllerNode {
 
   // Arms every timer at t (the heartbeats included) and starts over.
   void start(Scalar t) noexcept {
-    phase_ = NodePhase::kStartup;
     faults_ = 0;
-    new_faults_ = 0;
-    for (Scalar& s : heartbeat_seen_) s = t;
-    for (bool& op : operational_) op = false;
-    for (std::uint64_t& s : updated_at_sync_) s = 0;
-    enable_started_ = t;
+    unreported_ = 0;
     last_heartbeat_sent_ = t - map_.bus.heartbeat_period_s;
-    valve_ = cia408::ValveState::kNotReady;
-    command_ = cia408::kCommandInit;
+    begin(t);
     started_ = true;
   }
 
@@ -146,8 +152,12 @@ class ControllerNode {
       if (!expect(f, 4)) return;
       valve_ = cia408::decode_status(canopen::get_u16(f, 0));
       sample_.spool_actual = cia408::spool_value(canopen::get_i16(f, 2), map_.valve.full_scale_command);
-      updated_at_sync_[kValve] = counters_.syncs;
-      if (cia408::is_fault(valve_) && phase_ != NodePhase::kStartup) latch(kFaultValveReported);
+      refreshed(kValve);
+      if (valve_ == cia408::ValveState::kUnknown) latch(kFaultValveNotActive);
+      // While enabling a valve fault is what the R edge resets; running, any
+      // state but ACTIVE means the valve no longer follows the setpoint.
+      if (phase_ == NodePhase::kRunning && valve_ != cia408::ValveState::kActive)
+        latch(cia408::is_fault(valve_) ? kFaultValveReported : kFaultValveNotActive);
       if (std::abs(sample_.spool_actual) > map_.valve.plausible_spool_max * map_.valve.full_scale_command)
         latch(kFaultImplausibleSpool);
       return;
@@ -159,36 +169,33 @@ class ControllerNode {
       if (!map_.position_sensor.velocity.plausible(v)) latch(kFaultImplausibleVelocity);
       y_.position_m = x;
       y_.velocity_m_s = v;
-      updated_at_sync_[kPosition] = counters_.syncs;
+      refreshed(kPosition);
       return;
     }
     if (f.id == static_cast<std::uint32_t>(map_.pressure_p1.device.tpdo_cob_id)) {
       if (!expect(f, map_.pressure_p1.device.tpdo_dlc)) return;
       y_.p1_pa = decode(map_.pressure_p1.pressure, f);
       if (!map_.pressure_p1.pressure.plausible(y_.p1_pa)) latch(kFaultImplausibleP1);
-      updated_at_sync_[kP1] = counters_.syncs;
+      refreshed(kP1);
       return;
     }
     if (f.id == static_cast<std::uint32_t>(map_.pressure_p2.device.tpdo_cob_id)) {
       if (!expect(f, map_.pressure_p2.device.tpdo_dlc)) return;
       y_.p2_pa = decode(map_.pressure_p2.pressure, f);
       if (!map_.pressure_p2.pressure.plausible(y_.p2_pa)) latch(kFaultImplausibleP2);
-      updated_at_sync_[kP2] = counters_.syncs;
+      refreshed(kP2);
       return;
     }
     ++counters_.unknown;
   }
 
-  // One SYNC period at time t: appends the frames to send to `out`.
-  // Real-time: no allocation, no exception.
+  // One SYNC period at time t: appends the frames to send to `out`, at most
+  // eight. Real-time: no allocation, no exception.
   void tick(Scalar t, NodeFrames& out) noexcept {
     if (!started_) start(t);
     sample_.t = t;
     check_timeouts(t);
-    if (new_faults_) {
-      report_new_faults(out);
-      phase_ = NodePhase::kSafe;
-    }
+    if (faults_) phase_ = NodePhase::kSafe;
     switch (phase_) {
       case NodePhase::kStartup:
         send(out, canopen::nmt(canopen::NmtCommand::kStart, 0));
@@ -202,7 +209,7 @@ class ControllerNode {
         run_step(t, out);
         break;
       case NodePhase::kSafe:
-        send_valve(out, cia408::kCommandDisabled, 0);
+        safe_state(out);
         break;
     }
     send(out, canopen::sync());
@@ -212,24 +219,25 @@ class ControllerNode {
                                    canopen::NmtState::kOperational));
       last_heartbeat_sent_ = t;
     }
+    report_faults(out);  // last: the safe state and SYNC always have room
   }
+
+  // A frame the transport could not send (the loop calls this).
+  void transport_failed() noexcept { latch(kFaultTransport); }
 
   // The frames that leave the valve safe: setpoint 0, control word DISABLED.
   // For shutdown (SIGINT/SIGTERM) and as the latched fault reaction.
   void safe_state(NodeFrames& out) noexcept { send_valve(out, cia408::kCommandDisabled, 0); }
 
-  // Explicit reset of latched faults: the node re-enables the valve (with a
-  // rising edge of its fault-reset bit if the valve itself is in a fault state).
+  // Explicit reset of latched faults: starts over from NMT start with every
+  // received value forgotten, so the node runs again only on fresh data (and
+  // resets a faulted valve with a rising edge of R on the way).
   void reset_faults(Scalar t) noexcept {
     if (phase_ != NodePhase::kSafe) return;
     ++counters_.resets;
     faults_ = 0;
-    new_faults_ = 0;
-    for (Scalar& s : heartbeat_seen_) s = t;
-    for (std::uint64_t& s : updated_at_sync_) s = counters_.syncs;
-    phase_ = NodePhase::kEnabling;
-    enable_started_ = t;
-    command_ = cia408::kCommandInit;
+    unreported_ = 0;
+    begin(t);
   }
 
   NodePhase phase() const noexcept { return phase_; }
@@ -259,6 +267,23 @@ class ControllerNode {
     return -1;
   }
 
+  void begin(Scalar t) noexcept {
+    phase_ = NodePhase::kStartup;
+    for (Scalar& s : heartbeat_seen_) s = t;
+    for (bool& op : operational_) op = false;
+    for (std::uint64_t& s : updated_at_sync_) s = counters_.syncs;
+    fresh_ = 0;
+    enable_started_ = t;
+    valve_ = cia408::ValveState::kNotReady;
+    command_ = cia408::kCommandInit;
+    y_ = Measurement{};
+  }
+
+  void refreshed(int device) noexcept {
+    updated_at_sync_[device] = counters_.syncs;
+    fresh_ |= 1u << device;
+  }
+
   bool expect(const CanFrame& f, int dlc) noexcept {
     if (f.remote || f.dlc != dlc) {
       ++counters_.malformed;
@@ -280,7 +305,8 @@ class ControllerNode {
   void latch(std::uint32_t fault) noexcept {
     if (faults_ & fault) return;
     faults_ |= fault;
-    new_faults_ |= fault;
+    unreported_ |= fault;
+    ++counters_.faults;
   }
 
   void check_timeouts(Scalar t) noexcept {
@@ -297,16 +323,16 @@ class ControllerNode {
     if (phase_ == NodePhase::kEnabling && t - enable_started_ > map_.bus.enable_timeout_s) latch(kFaultEnableTimeout);
   }
 
-  void report_new_faults(NodeFrames& out) noexcept {
-    for (int i = 0; i < kNodeFaultCount; ++i) {
-      if (!(new_faults_ & (1u << i))) continue;
-      ++counters_.faults;
+  // One EMCY per latched fault, as many as the tick still has room for.
+  void report_faults(NodeFrames& out) noexcept {
+    for (int i = 0; i < kNodeFaultCount && unreported_ && out.size() < kNodeFramesCapacity; ++i) {
+      if (!(unreported_ & (1u << i))) continue;
+      unreported_ &= ~(1u << i);
       ++counters_.fault_counts[i];
       send(out, canopen::emcy(static_cast<std::uint8_t>(map_.bus.controller_node_id), kNodeFaultEmcyCodes[i],
                               0x11 /* generic + communication */, static_cast<std::uint8_t>(i), 0));
       ++counters_.emcy_sent;
     }
-    new_faults_ = 0;
   }
 
   void enable_step(Scalar t, NodeFrames& out) noexcept {
@@ -327,9 +353,9 @@ class ControllerNode {
       case ValveState::kDisabled: next = kCommandHold; break;
       case ValveState::kHold: next = kCommandActive; break;
       case ValveState::kActive:
+        if (fresh_ != (1u << kDeviceCount) - 1) break;  // every device heard from since enabling began
         phase_ = NodePhase::kRunning;
         run_started_ = t;
-        for (std::uint64_t& s : updated_at_sync_) s = counters_.syncs;
         std::visit([](auto& c) { c.reset(); }, controller_);
         run_step(t, out);
         return;
@@ -375,7 +401,8 @@ class ControllerNode {
   NodePhase phase_ = NodePhase::kStartup;
   bool started_ = false;
   std::uint32_t faults_ = 0;
-  std::uint32_t new_faults_ = 0;
+  std::uint32_t unreported_ = 0;  // latched, EMCY not yet sent
+  std::uint32_t fresh_ = 0;       // devices heard from since enabling began, by bit
   Scalar heartbeat_seen_[kDeviceCount] = {};
   bool operational_[kDeviceCount] = {};
   std::uint64_t updated_at_sync_[kDeviceCount] = {};

@@ -77,17 +77,22 @@ class PeriodicClock {
       next_ += missed * period_;
     }
     next_ += period_;
+    ++waits_;
     return late;
   }
 
   std::uint64_t overruns() const noexcept { return overruns_; }
   std::uint64_t skipped_periods() const noexcept { return skipped_; }
+  // Periods since the start, the skipped ones included: the loop's time base,
+  // so a stall shows in the node's timers instead of vanishing.
+  std::uint64_t elapsed_periods() const noexcept { return waits_ + skipped_; }
 
  private:
   std::int64_t period_;
   std::int64_t next_;
   std::uint64_t overruns_ = 0;
   std::uint64_t skipped_ = 0;
+  std::uint64_t waits_ = 0;
 };
 
 // mlockall(MCL_CURRENT | MCL_FUTURE): "" on success, else why not.
