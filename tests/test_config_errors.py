@@ -48,12 +48,24 @@ def test_shipped_cases_load(case):
         ("rate_theta = [4.5e3, 4e9, 9e-10, 1e-4]", "rate_theta = [4.5e3, 4e9]", "controllers.C1.rate_theta",
          "array of 4"),
         ("seed = 1", "seed = -1", "plant.position_noise.seed", "non-negative integer"),
+        ("sample_time_s = 1e-4", "sample_time_s = 1e-12", "plant.position_noise.sample_time_s", "must be >= 1e-7"),
+        ("plant_substeps = 2 ", "plant_substeps = 4294967298 ", "simulation.plant_substeps", "does not fit an int"),
+        ("plant_substeps = 2 ", "plant_substeps = 2000000 ", "simulation.plant_substeps", "must lie in [1, 100000]"),
+        ("amplitude_m = 0.02", "amplitude_m = 1.5", "trajectory.amplitude_m", "outside the stroke"),
+        ("position_m = 0.015", "position_m = 2.0", "initial_state.position_m", "strictly inside the stroke"),
+        ("window_s = 5.0", "window_s = 1e-6", "metrics.window_s", "must be >= simulation.controller_period_s"),
     ],
 )
 def test_bad_value_is_named(old, new, key, words):
     issues = issues_of(replaced(old, new))
     assert any(k == key and words in message for _, k, message in issues), issues
     assert all(file == "bad.toml" for file, _, _ in issues)
+
+
+def test_observer_bandwidth_must_suit_the_sampling():
+    with pytest.raises(ehservo.ConfigError) as info:
+        ehservo.load_case(2, {"controllers.C2.observer_bandwidth_rad_s": 3e4})
+    assert keys(info.value.issues) == ["controllers.C2.observer_bandwidth_rad_s"]
 
 
 def test_unknown_key_is_an_error_with_its_line():

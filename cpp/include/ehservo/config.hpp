@@ -229,7 +229,9 @@ class TomlReader {
   }
   void read(const char* key, const toml::node& n, int& out) {
     if (!n.is_integer()) return error(key, "expected an integer, got " + type_name(n) + detail::where(n));
-    out = static_cast<int>(n.as_integer()->get());
+    const std::int64_t v = n.as_integer()->get();
+    if (v < -2147483647 || v > 2147483647) return error(key, std::to_string(v) + " does not fit an int" + detail::where(n));
+    out = static_cast<int>(v);
   }
   void read(const char* key, const toml::node& n, std::uint64_t& out) {
     if (!n.is_integer() || n.as_integer()->get() < 0)
@@ -372,7 +374,9 @@ inline void validate_plant(Validator& v, const CylinderParams& p) {
   v.positive("plant.end_stops.stiffness_n_per_m", p.end_stops.stiffness_n_per_m);
   v.non_negative("plant.end_stops.damping_n_s_per_m", p.end_stops.damping_n_s_per_m);
   v.non_negative("plant.position_noise.power_m2_s", p.position_noise.power_m2_s);
-  v.positive("plant.position_noise.sample_time_s", p.position_noise.sample_time_s);
+  // A noise slot is drawn per sample time: far below the controller period it
+  // is work without effect, and t/sample_time must stay a sane integer.
+  v.at_least("plant.position_noise.sample_time_s", p.position_noise.sample_time_s, "1e-7 s", 1e-7);
 }
 
 inline void validate_arc(Validator& v, const std::string& k, const AdaptiveRobustGains& g) {
@@ -398,14 +402,19 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   Validator v(c.source, issues);
   v.positive("simulation.duration_s", c.simulation.duration_s);
   v.positive("simulation.controller_period_s", c.simulation.controller_period_s);
-  if (c.simulation.plant_substeps < 1)
-    v.fail("simulation.plant_substeps", std::to_string(c.simulation.plant_substeps) + " must be >= 1");
+  if (c.simulation.plant_substeps < 1 || c.simulation.plant_substeps > 100000)
+    v.fail("simulation.plant_substeps", std::to_string(c.simulation.plant_substeps) + " must lie in [1, 100000]");
+  else if (c.simulation.controller_period_s / c.simulation.plant_substeps < 1e-7)
+    v.fail("simulation.plant_substeps", "a plant step of " +
+                                            format_real(c.simulation.controller_period_s / c.simulation.plant_substeps) +
+                                            " s is below 1e-7 s");
   if (c.simulation.input_delay_periods < 0 || c.simulation.input_delay_periods > kMaxInputDelayPeriods)
     v.fail("simulation.input_delay_periods", std::to_string(c.simulation.input_delay_periods) + " must lie in [0, " +
                                                  std::to_string(kMaxInputDelayPeriods) + "]");
   if (c.simulation.controller_period_s > 0 && c.simulation.duration_s / c.simulation.controller_period_s > 1e8)
     v.fail("simulation.duration_s", "more than 1e8 samples: the trace would not fit in memory");
-  v.positive("metrics.window_s", c.metrics.window_s);
+  v.at_least("metrics.window_s", c.metrics.window_s, "simulation.controller_period_s",
+             c.simulation.controller_period_s);
   v.at_least("simulation.duration_s", c.simulation.duration_s, "metrics.window_s", c.metrics.window_s);
   validate_plant(v, c.plant);
 
@@ -415,8 +424,23 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
            "plant.supply_pressure_pa", p.supply_pressure_pa);
   v.within("initial_state.p2_pa", s0.p2_pa, "plant.return_pressure_pa", p.return_pressure_pa,
            "plant.supply_pressure_pa", p.supply_pressure_pa);
-  v.within("initial_state.position_m", s0.position_m, "−V01/A1", -p.volume_v01_m3 / p.area_a1_m2, "V02/A2",
-           p.volume_v02_m3 / p.area_a2_m2);
+  // The piston must stay inside the chambers of both the plant and the
+  // controller's model (V1, V2 > 0), from the start and along the trajectory.
+  if (p.area_a1_m2 > 0 && p.area_a2_m2 > 0 && c.controller_model.area_a1_m2 > 0 && c.controller_model.area_a2_m2 > 0) {
+    const Scalar lo = std::max(-p.volume_v01_m3 / p.area_a1_m2,
+                               -c.controller_model.volume_v01_m3 / c.controller_model.area_a1_m2);
+    const Scalar hi = std::min(p.volume_v02_m3 / p.area_a2_m2,
+                               c.controller_model.volume_v02_m3 / c.controller_model.area_a2_m2);
+    if (!(s0.position_m > lo && s0.position_m < hi))
+      v.fail("initial_state.position_m", format_real(s0.position_m) + " must lie strictly inside the stroke (" +
+                                             format_real(lo) + ", " + format_real(hi) + ") where V1, V2 > 0");
+    const Scalar reach = std::abs(c.trajectory.amplitude_m) + std::abs(c.trajectory.offset_m);
+    if (!(c.trajectory.offset_m - std::abs(c.trajectory.amplitude_m) > lo &&
+          c.trajectory.offset_m + std::abs(c.trajectory.amplitude_m) < hi))
+      v.fail("trajectory.amplitude_m", "offset ± amplitude reaches " + format_real(reach) +
+                                           " m, outside the stroke (" + format_real(lo) + ", " + format_real(hi) +
+                                           ") where V1, V2 > 0");
+  }
 
   v.positive("trajectory.frequency_rad_s", c.trajectory.frequency_rad_s);
   v.positive("trajectory.ramp_time_constant_s", c.trajectory.ramp_time_constant_s);
@@ -455,6 +479,9 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
     } else if (const auto* g = std::get_if<ArcEsoNnGains>(&spec.gains)) {
       validate_arc(v, k, g->arc);
       v.positive(k + ".observer_bandwidth_rad_s", g->observer_bandwidth_rad_s);
+      // Forward Euler keeps the observer's poles at −ω0 stable for ω0·h < 2; ask for margin.
+      v.less(k + ".observer_bandwidth_rad_s", g->observer_bandwidth_rad_s, "1/simulation.controller_period_s",
+             1 / c.simulation.controller_period_s);
     } else if (const auto* g = std::get_if<PidGains>(&spec.gains)) {
       v.non_negative(k + ".kp_per_m", g->kp_per_m);
       v.non_negative(k + ".ki_per_m_s", g->ki_per_m_s);

@@ -65,8 +65,10 @@ inline HydraulicTerms hydraulic_terms(const CylinderModel& m, const Measurement&
   const Scalar x = y.position_m, p1 = y.p1_pa, p2 = y.p2_pa;
   const Scalar A1 = m.area_a1_m2, A2 = m.area_a2_m2;
   h.x3 = (A1 * p1 - A2 * p2) / m.mass_kg;
-  h.l1 = A1 / (m.volume_v01_m3 + A1 * x);
-  h.l2 = A2 / (m.volume_v02_m3 - A2 * x);
+  // Volumes floored at 1 % of the dead volume, as the plant's: a position
+  // reading past the stroke must not make l1, l2 (and so G) negative.
+  h.l1 = A1 / std::max(m.volume_v01_m3 + A1 * x, 0.01 * m.volume_v01_m3);
+  h.l2 = A2 / std::max(m.volume_v02_m3 - A2 * x, 0.01 * m.volume_v02_m3);
   h.velocity_gain = h.l1 * A1 + h.l2 * A2;
   h.leakage_term = (h.l1 + h.l2) * (p1 - p2);
   const Scalar ps = m.supply_pressure_pa, pr = m.return_pressure_pa, floor = m.min_pressure_drop_pa;
