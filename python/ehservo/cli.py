@@ -292,6 +292,16 @@ def cmd_study(args, out: TextIO) -> int:
     return 0
 
 
+def cmd_rig(args, out: TextIO) -> int:
+    from ehservo import rig
+
+    try:
+        return rig.run_cli(config=args.config, channel=args.can, interface=args.interface, duration_s=args.duration,
+                           log=args.log, faults=args.fault, out=out)
+    except rig.RigError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _execute(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO) -> int:
     started = time.perf_counter()
     written = run_jobs(jobs, out_dir, summary_name, out)
@@ -332,6 +342,27 @@ def build_parser() -> argparse.ArgumentParser:
                          "θ̂(0), and the largest clean controller period of every controller.")
     stu.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     stu.set_defaults(func=cmd_study)
+
+    rg = sub.add_parser("rig", help="the simulated test rig on a CAN bus (valve, position sensor, two pressure "
+                        "transducers and the cylinder), in lock-step with the controller's SYNC",
+                        description="Runs the CANopen devices of a rig file (built from the EDS files beside it) "
+                        "and the plant of its scenario on a CAN interface, one plant period per SYNC, until "
+                        "--duration of rig time has passed or SIGINT/SIGTERM. Fault SPECs (T, T2 rig times in s; "
+                        "DEVICE valve, position_sensor, pressure_p1 or pressure_p2): drop-heartbeat:DEVICE@T[..T2], "
+                        "freeze:DEVICE@T[..T2], garbage[:COUNT[,SEED]]@T, valve-fault@T, "
+                        "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], bus-off@T, bus-error@T "
+                        "(the last two on the virtual interface only).")
+    rg.add_argument("--config", required=True, metavar="FILE", help="rig file, e.g. firmware_config/rig/rig.toml")
+    rg.add_argument("--can", required=True, metavar="IFACE", help="CAN channel, e.g. vcan0")
+    rg.add_argument("--interface", default="socketcan", choices=["socketcan", "virtual"],
+                    help="python-can interface (default: socketcan)")
+    rg.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of rig time (default: run "
+                    "until SIGINT/SIGTERM)")
+    rg.add_argument("--log", metavar="FILE", help="bus log, .asc or .blf (stamped with rig time)")
+    rg.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                    help="inject a fault at a rig time, e.g. drop-heartbeat:valve@2.0, freeze:position_sensor@3.0, "
+                    "garbage@1.0, valve-fault@4.0 (repeatable)")
+    rg.set_defaults(func=cmd_rig)
     return parser
 
 

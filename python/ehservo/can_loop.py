@@ -1,0 +1,173 @@
+"""The whole CANopen loop in one process, deterministic: ControllerNode ↔ virtual bus ↔ SimulatedRig.
+
+``run_in_process(rig_path, duration_s)`` puts two python-can ``virtual`` Bus
+objects on one fresh channel, one for the controller, one for the rig, and
+steps the loop one SYNC period at a time, k = 0, 1, …, t = k · sync_period_s:
+
+1. every frame pending on the controller side is handed to
+   ``node.receive(frame, t)`` (what the rig sent in answer to SYNC k − 1);
+2. scheduled ``resets`` due at t call ``node.reset_faults(t)`` (here, after
+   the inputs of the cycle were read, as a real-time loop would apply an
+   operator's reset; ``(t, "before_receive")`` applies it before step 1);
+3. ``node.tick(t)`` → its frames are sent on the controller side (RPDO, SYNC,
+   NMT, heartbeat, EMCY); a send the bus refuses (``can.CanError``), or one
+   scheduled to fail by ``transport_failures``, is not sent and is reported
+   with ``node.transport_failed()``, as the real-time loop does;
+4. ``rig.poll(0)`` processes them. The virtual bus delivers synchronously
+   between Bus objects of a channel (``send`` puts a copy into every other
+   queue before it returns): the loop checks that the rig processed exactly
+   the frames the node sent, and the rig's answers are pending on the
+   controller side when step 1 of the next period reads them.
+
+No thread, no wall clock: two runs give identical traces.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import can
+import numpy as np
+
+from ehservo import _core
+from ehservo.rig import DEVICES, SimulatedRig
+
+_channels = itertools.count()
+
+
+def frame_from_message(msg: can.Message) -> _core.CanFrame:
+    """A python-can Message as the node's CanFrame (error frames keep their error class in id)."""
+    if msg.is_error_frame:
+        return _core.CanFrame(id=msg.arbitration_id, data=bytes(msg.data[:8]), error=True)
+    data = b"" if msg.is_remote_frame else bytes(msg.data)
+    return _core.CanFrame(id=msg.arbitration_id, data=data, remote=msg.is_remote_frame,
+                          extended=msg.is_extended_id, dlc=msg.dlc)
+
+
+def message_from_frame(frame: _core.CanFrame) -> can.Message:
+    """The node's CanFrame as a python-can Message."""
+    return can.Message(arbitration_id=frame.id, data=frame.data, dlc=frame.dlc, is_extended_id=frame.extended,
+                       is_remote_frame=frame.remote, is_error_frame=frame.error, check=False)
+
+
+def _reset_schedule(resets: Iterable, period: float) -> dict[int, str]:
+    schedule = {}
+    for r in resets:
+        t, where = (r, "before_tick") if isinstance(r, (int, float)) else r
+        if where not in ("before_tick", "before_receive"):
+            raise ValueError(f"a reset applies 'before_tick' or 'before_receive', got {where!r}")
+        if not (math.isfinite(t) and t >= 0):
+            raise ValueError(f"a reset time must be finite and >= 0, got {t!r}")
+        schedule[max(0, math.ceil(t / period - 1e-9))] = where
+    return schedule
+
+
+def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence = (), log: Optional[str | Path] = None,
+                   resets: Iterable = (), devices: Iterable[str] = DEVICES,
+                   eds_dir: Optional[str | Path] = None, transport_failures: Iterable[float] = ()) -> dict:
+    """Runs the controller node against the simulated rig for `duration_s` (whole SYNC periods).
+
+    faults: fault specs for the rig (``ehservo.rig.parse_fault`` strings or FaultSpecs);
+    log: a .asc/.blf bus log of the rig's side; resets: times (s) at which to call
+    ``node.reset_faults`` (or ``(t, "before_receive")``); devices: the devices the rig simulates;
+    transport_failures: times (s) at whose tick the first frame's send fails (a full TX queue).
+
+    Returns numpy arrays per tick — t, t_run, x1d, x1, e = x1 − x1d (all as the node saw
+    them: x1 is the position it used, from the previous SYNC), u, phase, valve (the valve
+    state the node decoded), control_word and setpoint_counts of the valve RPDO it sent
+    (−1 if none), emcy_sent — the per-tick lists samples, faults_trace, counters_trace,
+    emcy (k, t, error code, fault bit of every EMCY the node sent), the node's final
+    counters and faults, the rig's record (``rig``) and the node itself (``node``).
+    """
+    rig_config = _core.load_rig(str(rig_path))
+    period = float(rig_config.can_map()["bus"]["sync_period_s"])
+    ticks = int(round(duration_s / period))
+    schedule = _reset_schedule(resets, period)
+    failing = {max(0, math.ceil(t / period - 1e-9)) for t in transport_failures}
+    controller_id = int(rig_config.can_map()["bus"]["controller_node_id"])
+    valve_rpdo_id = int(rig_config.can_map()["valve"]["rpdo_cob_id"])
+    channel = f"ehservo-can-loop-{os.getpid()}-{next(_channels)}"
+    controller_bus = can.Bus(interface="virtual", channel=channel)
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    node = _core.ControllerNode(rig_config)
+    samples, faults_trace, counters_trace, phases, valves = [], [], [], [], []
+    control_words = np.full(ticks, -1, dtype=np.int64)
+    setpoints = np.full(ticks, -1, dtype=np.int64)
+    emcy = []
+
+    def receive_pending(t: float) -> None:
+        while (msg := controller_bus.recv(timeout=0)) is not None:
+            node.receive(frame_from_message(msg), t)
+
+    try:
+        with SimulatedRig(rig_config, rig_bus, log=log, devices=devices, eds_dir=eds_dir) as rig:
+            for f in faults:
+                rig.add_fault(f)
+            for k in range(ticks):
+                t = k * period
+                if schedule.get(k) == "before_receive":
+                    node.reset_faults(t)
+                receive_pending(t)
+                if schedule.get(k) == "before_tick":
+                    node.reset_faults(t)
+                frames = node.tick(t)
+                sent = 0
+                for i, frame in enumerate(frames):
+                    try:
+                        if i == 0 and k in failing:
+                            raise can.CanOperationError("scheduled transport failure (transport_failures)")
+                        controller_bus.send(message_from_frame(frame), timeout=0)
+                        sent += 1
+                    except can.CanError:
+                        node.transport_failed()
+                    if frame.id == valve_rpdo_id:
+                        data = frame.data
+                        control_words[k] = int.from_bytes(data[0:2], "little")
+                        setpoints[k] = int.from_bytes(data[2:4], "little", signed=True)
+                    elif frame.id == 0x080 + controller_id:
+                        data = frame.data
+                        emcy.append((k, t, int.from_bytes(data[0:2], "little"), data[3]))
+                processed = rig.poll(0)
+                if processed != sent:
+                    raise RuntimeError(f"the virtual bus did not deliver synchronously: the node sent "
+                                       f"{sent} frames at t = {t:g} s, the rig processed {processed}")
+                samples.append(node.sample)
+                faults_trace.append(node.faults)
+                counters_trace.append(node.counters)
+                phases.append(node.phase)
+                valves.append(node.sample["valve"])
+            record = rig.record
+    finally:
+        controller_bus.shutdown()
+        rig_bus.shutdown()
+
+    def column(key: str) -> np.ndarray:
+        return np.array([s[key] for s in samples], dtype=float)
+
+    x1d, x1 = column("x1d_m"), column("x1_m")
+    return {
+        "t": np.arange(ticks) * period,
+        "t_run": column("t_run_s"),
+        "x1d": x1d,
+        "x1": x1,
+        "e": x1 - x1d,
+        "u": column("u"),
+        "phase": np.array(phases),
+        "valve": np.array(valves),
+        "control_word": control_words,
+        "setpoint_counts": setpoints,
+        "emcy_sent": np.array([c["emcy_sent"] for c in counters_trace], dtype=np.int64),
+        "emcy": emcy,
+        "samples": samples,
+        "faults_trace": faults_trace,
+        "counters_trace": counters_trace,
+        "counters": node.counters,
+        "faults": node.faults,
+        "rig": record,
+        "node": node,
+        "period_s": period,
+    }
