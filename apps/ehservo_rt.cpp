@@ -21,7 +21,6 @@
 #include <vector>
 
 #include "ehservo/controller_node.hpp"
-#include "ehservo/position_sensor.hpp"
 #include "ehservo/realtime_loop.hpp"
 #include "ehservo/socketcan_transport.hpp"
 
@@ -164,11 +163,9 @@ int main(int argc, char** argv) {
     node.emplace(rig);
   }
   const ControllerSpec& spec = *rig.scenario.find(rig.controller);
-  AnyController controller = make_controller(rig.scenario, spec, period_s);
+  AnyController controller = make_controller(rig.scenario, spec, period_s);  // --sim only; the node has its own
   const AsymmetricCylinder plant = make_plant(rig.scenario);
-  PlantState state = rig.scenario.initial_state.plant_state();
-  PositionSensor sensor(rig.scenario.plant.position_noise);
-  const int substeps = std::max(1, static_cast<int>(rig.scenario.simulation.plant_substeps));
+  SampledPlant sim_plant(plant, rig.scenario.initial_state.plant_state(), rig.scenario.simulation);
   std::vector<TelemetryRow> telemetry(periods);
   auto histogram = std::make_unique<LatencyHistogram>();
 
@@ -242,15 +239,11 @@ int main(int argc, char** argv) {
     } else {
       // read: sample the in-process plant; update: the controller; write: hold u over the period.
       const Reference r = evaluate(rig.scenario.trajectory, t);
-      Measurement y;
-      y.position_m = sensor.measure(state.position(), t);
-      y.velocity_m_s = state.velocity();
-      y.p1_pa = state.p1();
-      y.p2_pa = state.p2();
+      const Measurement y = sim_plant.measure(t);
       const Scalar u = std::visit([&](auto& c) { return c.update(t, r, y); }, controller);
       const ControllerDiagnostics& d = std::visit([](auto& c) -> const ControllerDiagnostics& { return c.diagnostics(); },
                                                   controller);
-      for (int i = 0; i < substeps; ++i) plant.step_rk4(state, u, t + i * period_s / substeps, period_s / substeps);
+      sim_plant.hold(u, t);
       row.t_run = t;
       row.x1d = r.x;
       row.x1 = y.position_m;
@@ -261,7 +254,7 @@ int main(int argc, char** argv) {
       row.phase = static_cast<int>(NodePhase::kRunning);
       row.valve = static_cast<int>(cia408::ValveState::kActive);
       row.faults = 0;
-      row.e = state.position() - r.x;
+      row.e = sim_plant.state().position() - r.x;
       row.rho = d.rho;
       row.z1 = d.z1;
       row.z2 = d.z2;

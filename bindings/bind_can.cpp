@@ -131,6 +131,8 @@ void bind_can(py::module_& m) {
           },
           "The frames that leave the valve safe (setpoint 0, control word DISABLED).")
       .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"), "Explicit reset of latched faults.")
+      .def("transport_failed", &ControllerNode::transport_failed,
+           "Tells the node a frame could not be sent: latches the transport fault.")
       .def_property_readonly("phase", [](const ControllerNode& n) { return phase_name(n.phase()); })
       .def_property_readonly("faults",
                              [](const ControllerNode& n) {

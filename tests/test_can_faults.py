@@ -102,9 +102,7 @@ CASES = [
     ("bus_off", {"faults": ["bus-off@1.0"]}, 1.1, next_tick_bound),
     ("heartbeat_p2", {"devices": ("valve", "position_sensor", "pressure_p1")}, 0.3, heartbeat_bound),
     ("enable_timeout", {"faults": ["valve-not-ready@0"]}, 2.1, enable_bound),
-    pytest.param("transport", {"transport_failures": [1.0]}, 1.1, next_tick_bound, marks=pytest.mark.xfail(
-        strict=True, raises=AttributeError,
-        reason="bindings/bind_can.cpp does not bind ControllerNode::transport_failed()")),
+    pytest.param("transport", {"transport_failures": [1.0]}, 1.1, next_tick_bound),
 ]
 IDS = ["heartbeat_p2-never-speaks" if "devices" in c[1] else c[0] for c in CASES[:-1]] + ["transport"]
 EXPECTED_VALVE = {"valve_fault": "FAULT_DISABLED", "enable_timeout": "INIT", "valve_not_active": "INIT"}

@@ -13,6 +13,12 @@
 // sensor TPDOs, sends the valve RPDO, then SYNC (so the rig applies u on that
 // SYNC and answers with the next samples).
 //
+// Time. The samples a tick acts on were taken at the SYNC before it, one
+// period earlier; NodeSample::t_run, the controller's time and the reference
+// are of that instant, so measurement and x1d pair up as in the simulator with
+// input_delay_periods = 1. The trajectory's t = 0 is the sample before the
+// first running tick.
+//
 // Faults latch until reset_faults(): a heartbeat missing past its timeout
 // (timers armed at start, so a device that never speaks is caught), device
 // data older than stale_sync_periods SYNCs, a value out of its plausible range
@@ -100,7 +106,7 @@ struct NodeCounters {
 // What the node last did, for telemetry.
 struct NodeSample {
   Scalar t = 0;         // time of the tick, s
-  Scalar t_run = 0;     // time since the node started running (the trajectory's time)
+  Scalar t_run = 0;     // the trajectory's time of the samples acted on (one period before t)
   Reference reference;
   Measurement measurement;
   Scalar u = 0;         // the command sent (0 unless running)

@@ -95,6 +95,86 @@ struct Trace {
   void allocate(Eigen::Index rows) { data.setConstant(rows, kTraceChannelCount, ControllerDiagnostics::kNone); }
 };
 
+inline void write_row(Trace& trace, Eigen::Index k, Scalar t, const Reference& r, const PlantState& s,
+                      const Measurement& y, Scalar u, Scalar u_valve, const ControllerDiagnostics& d) noexcept {
+  auto row = trace.data.row(k);
+  row[kTime] = t;
+  row[kReference] = r.x;
+  row[kReferenceVelocity] = r.v;
+  row[kPosition] = s.position();
+  row[kMeasuredPosition] = y.position_m;
+  row[kVelocity] = s.velocity();
+  row[kPressure1] = s.p1();
+  row[kPressure2] = s.p2();
+  row[kCommand] = u;
+  row[kValveInput] = u_valve;
+  row[kError] = s.position() - r.x;  // the true error, not the measured one
+  row[kRho] = d.rho;
+  row[kZ1] = d.z1;
+  row[kZ2] = d.z2;
+  row[kZ3] = d.z3;
+  row.template segment<4>(kTheta1) = d.theta_hat.transpose();
+  row[kNetwork1] = d.nn1;
+  row[kNetwork2] = d.nn2;
+  row[kKs2] = d.ks2;
+  row[kKs3] = d.ks3;
+  row[kCommandModel] = d.u_a;
+  row[kCommandRobust] = d.u_s;
+  row[kObserverDisturbance] = d.disturbance;
+  trace.rows_written = k + 1;
+  trace.funnel_clips = d.funnel_clips;
+}
+
+// The plant as a sampled-data system: measure() reads the sensors at a
+// sample, hold() applies a command over the following period (through the
+// input delay line) by plant_substeps RK4 steps. The simulator and the
+// real-time loop's --sim mode share it. Allocates nothing, never throws.
+class SampledPlant {
+ public:
+  SampledPlant(const AsymmetricCylinder& plant, const PlantState& initial, const SimulationParams& sim) noexcept
+      : plant_(plant),
+        sensor_(plant.params().position_noise),
+        state_(initial),
+        h_(sim.controller_period_s),
+        substeps_(sim.plant_substeps),
+        delay_(sim.input_delay_periods) {}
+
+  Measurement measure(Scalar t) noexcept {
+    Measurement y;
+    y.position_m = sensor_.measure(state_.position(), t);
+    y.velocity_m_s = state_.velocity();
+    y.p1_pa = state_.p1();
+    y.p2_pa = state_.p2();
+    return y;
+  }
+
+  // u computed at sample k (time t) goes in the delay line; the command that
+  // reaches the valve over [t, t + h] is u_{k−d} (0 before the first one).
+  // Returns that command.
+  Scalar hold(Scalar u, Scalar t) noexcept {
+    const int slots = delay_ + 1;
+    pending_[k_ % slots] = u;
+    const Scalar applied = k_ >= delay_ ? pending_[(k_ - delay_) % slots] : 0;
+    ++k_;
+    const Scalar hs = h_ / substeps_;
+    for (int i = 0; i < substeps_; ++i) plant_.step_rk4(state_, applied, t + i * hs, hs);
+    return applied;
+  }
+
+  const PlantState& state() const noexcept { return state_; }
+  const AsymmetricCylinder& plant() const noexcept { return plant_; }
+
+ private:
+  const AsymmetricCylinder& plant_;
+  PositionSensor sensor_;
+  PlantState state_;
+  Scalar h_;
+  int substeps_;
+  int delay_;
+  std::int64_t k_ = 0;
+  Scalar pending_[kMaxInputDelayPeriods + 1] = {};  // a ring by k mod (d + 1)
+};
+
 // Runs the closed loop from `initial` for sim.samples() samples into the
 // preallocated `trace`. The controller is reset first. Allocates nothing,
 // never throws; `trace` must have been allocated with sim.samples() rows.
@@ -102,61 +182,26 @@ template <class Controller>
 void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const TrajectoryParams& trajectory,
               Controller& controller, const SimulationParams& sim, Trace& trace) noexcept {
   const Scalar h = sim.controller_period_s;
-  const Scalar hs = h / sim.plant_substeps;
   const Eigen::Index n = trace.data.rows();
-  PositionSensor sensor(plant.params().position_noise);
-  PlantState s = initial;
-  Scalar pending[kMaxInputDelayPeriods + 1] = {};  // u_k … u_{k−d}, a ring by k mod (d + 1)
-  const int slots = sim.input_delay_periods + 1;
+  SampledPlant loop(plant, initial, sim);
   controller.reset();
   trace.rows_written = 0;
   trace.diverged = false;
   for (Eigen::Index k = 0; k < n; ++k) {
     const Scalar t = static_cast<Scalar>(k) * h;
     const Reference r = evaluate(trajectory, t);
-    Measurement y;
-    y.position_m = sensor.measure(s.position(), t);
-    y.velocity_m_s = s.velocity();
-    y.p1_pa = s.p1();
-    y.p2_pa = s.p2();
+    const PlantState s = loop.state();
+    const Measurement y = loop.measure(t);
     const Scalar u = controller.update(t, r, y);
     const ControllerDiagnostics& d = controller.diagnostics();
-
-    auto row = trace.data.row(k);
-    row[kTime] = t;
-    row[kReference] = r.x;
-    row[kReferenceVelocity] = r.v;
-    row[kPosition] = s.position();
-    row[kMeasuredPosition] = y.position_m;
-    row[kVelocity] = s.velocity();
-    row[kPressure1] = s.p1();
-    row[kPressure2] = s.p2();
-    pending[k % slots] = u;
-    const Scalar applied = k >= sim.input_delay_periods ? pending[(k - sim.input_delay_periods) % slots] : 0;
-    row[kCommand] = u;
-    row[kValveInput] = plant.valve_input(applied);
-    row[kError] = s.position() - r.x;  // the true error, not the measured one
-    row[kRho] = d.rho;
-    row[kZ1] = d.z1;
-    row[kZ2] = d.z2;
-    row[kZ3] = d.z3;
-    row.template segment<4>(kTheta1) = d.theta_hat.transpose();
-    row[kNetwork1] = d.nn1;
-    row[kNetwork2] = d.nn2;
-    row[kKs2] = d.ks2;
-    row[kKs3] = d.ks3;
-    row[kCommandModel] = d.u_a;
-    row[kCommandRobust] = d.u_s;
-    row[kObserverDisturbance] = d.disturbance;
-    trace.rows_written = k + 1;
-    trace.funnel_clips = d.funnel_clips;
-
     if (!std::isfinite(u) || !s.q.allFinite()) {
+      write_row(trace, k, t, r, s, y, u, u, d);
       trace.diverged = true;
       trace.diverged_at_s = t;
       return;
     }
-    for (int i = 0; i < sim.plant_substeps; ++i) plant.step_rk4(s, applied, t + i * hs, hs);
+    const Scalar applied = loop.hold(u, t);
+    write_row(trace, k, t, r, s, y, u, plant.valve_input(applied), d);
   }
 }
 
