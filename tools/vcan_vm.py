@@ -37,7 +37,7 @@ How:
     dir on the host, mounted at /run/vcan-vm in the VM) carries the command in
     (run.sh) and its stdout, stderr and exit status out; the host tails stdout/stderr
     while the command runs.
-  * QEMU: ``-accel tcg -cpu max -m 1024 -smp 1 -nodefaults``, console on a file.
+  * QEMU: ``-accel tcg,thread=multi -cpu max -m 1024 -smp <host cores, ≤ 4> -nodefaults``, console on a file.
     ``-cpu max`` because the default CPU model lacks SSE4.2/AVX and numpy dies of
     SIGILL on it; TCG because KVM hung on this kind of machine.
   * The guest loads the modules, brings up ``lo`` and ``vcan0`` (``ip link add dev
@@ -586,8 +586,11 @@ def run_in_vm(argv, *, cwd=None, env=None, timeout: float = DEFAULT_TIMEOUT_S,
             (ctl / name).write_bytes(b"")
         console = ctl / "console.log"
         # -cpu max: the default qemu64 model lacks SSE4.2/AVX, and numpy's wheels die
-        # of SIGILL on it.  TCG only: /dev/kvm may exist here, but KVM hung.
-        cmd = [qemu, "-accel", "tcg", "-cpu", "max", "-m", str(memory_mb), "-smp", "1",
+        # of SIGILL on it.  TCG only: /dev/kvm may exist here, but KVM hung.  As many
+        # vCPUs as host cores (multi-threaded TCG), so processes on the bus (a
+        # controller and a rig) do not take turns on one emulated CPU.
+        cpus = str(max(1, min(os.cpu_count() or 1, 4)))
+        cmd = [qemu, "-accel", "tcg,thread=multi", "-cpu", "max", "-m", str(memory_mb), "-smp", cpus,
                "-nodefaults", "-no-user-config", "-display", "none", "-no-reboot",
                "-monitor", "none", "-serial", f"file:{console}",
                "-kernel", str(entry / "kernel"), "-initrd", str(entry / "initramfs.cpio"),

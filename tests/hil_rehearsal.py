@@ -1,0 +1,203 @@
+"""The hardware-in-the-loop rehearsal on a real SocketCAN bus (vcan0), as separate processes.
+
+Run where vcan0 exists (the host, or the VM of tools/vcan_vm.py). It records the
+whole bus with python-can's ASC logger (both directions: it is a third socket on
+the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
+
+1. track_then_kill_rig: `ehservo rig` and `ehservo-rt` on vcan0 track Case 2's
+   trajectory; then the rig is killed (SIGKILL: no goodbye on the bus) and the
+   controller must drive the valve to its safe state.
+2. sigterm_controller: the controller is stopped with SIGTERM while running; the
+   rig must see the valve disabled.
+
+Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+BIN = Path(sys.executable).parent
+EHSERVO, EHSERVO_RT = str(BIN / "ehservo"), str(BIN / "ehservo-rt")
+VALVE_RPDO, VALVE_TPDO, SYNC = 0x210, 0x190, 0x080
+SAFE_CONTROL_WORD, ACTIVE_CONTROL_WORD = 0x0001, 0x0007
+STATUS_DISABLED = 0x9
+
+
+class BusRecorder:
+    """Every frame on vcan0, with its time, into an ASC file and a list."""
+
+    def __init__(self, path: Path):
+        self.bus = can.Bus(interface="socketcan", channel="vcan0", receive_own_messages=False)
+        self.writer = can.ASCWriter(str(path))
+        self.frames: list[tuple[float, int, bytes]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            self.writer.on_message_received(msg)
+            self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+
+    def wait_for(self, predicate, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if any(predicate(f) for f in list(self.frames)):
+                return True
+            time.sleep(0.02)
+        return False
+
+    def close(self):
+        self._stop.set()
+        self._thread.join()
+        self.writer.stop()
+        self.bus.shutdown()
+
+
+def control_word(data: bytes) -> int:
+    return data[0] | (data[1] << 8)
+
+
+def setpoint(data: bytes) -> int:
+    return int.from_bytes(data[2:4], "little", signed=True)
+
+
+def start_rig(rig: Path, log: Path | None = None) -> subprocess.Popen:
+    args = [EHSERVO, "rig", "--config", str(rig), "--can", "vcan0", "--interface", "socketcan"]
+    if log:
+        args += ["--log", str(log)]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def start_controller(rig: Path, duration_s: float, telemetry: Path) -> subprocess.Popen:
+    return subprocess.Popen([EHSERVO_RT, "--config", str(rig), "--can", "vcan0", "--duration", str(duration_s),
+                             "--log", str(telemetry)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def rig_ready(recorder: BusRecorder, rig_node_ids, timeout_s: float) -> bool:
+    """The rig is up once every device has sent its boot-up heartbeat."""
+    return all(recorder.wait_for(lambda f, n=n: f[1] == 0x700 + n, timeout_s) for n in rig_node_ids)
+
+
+def read_telemetry(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> dict:
+    recorder = BusRecorder(results / "bus_track_then_kill.asc")
+    rig_proc = start_rig(rig)
+    try:
+        ready = rig_ready(recorder, node_ids, 120)
+        telemetry = results / "telemetry_track_then_kill.csv"
+        rt = start_controller(rig, track_s + 4.0, telemetry)
+        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        time.sleep(track_s)
+        t_kill = time.time()
+        rig_proc.send_signal(signal.SIGKILL)
+        rig_proc.wait()
+        rt_out, _ = rt.communicate(timeout=120)
+    finally:
+        if rig_proc.poll() is None:
+            rig_proc.kill()
+        recorder.close()
+    frames = recorder.frames
+    # The detection, counted in SYNC periods on the bus: SYNCs from the rig's last
+    # frame to the controller's first safe-state RPDO.
+    rig_ids = {0x700 + n for n in node_ids} | {0x180 + n for n in node_ids}
+    last_rig = max(i for i, f in enumerate(frames) if f[1] in rig_ids)
+    first_safe = next((i for i, f in enumerate(frames) if i > last_rig and f[1] == VALVE_RPDO
+                       and control_word(f[2]) == SAFE_CONTROL_WORD and setpoint(f[2]) == 0), None)
+    syncs_to_safe = None if first_safe is None else sum(1 for f in frames[last_rig:first_safe] if f[1] == SYNC)
+    after_safe = [] if first_safe is None else [f for f in frames[first_safe:] if f[1] == VALVE_RPDO]
+    rows = read_telemetry(telemetry)
+    running_rows = [r for r in rows if r["phase"] == "running"]
+    return {
+        "rig_ready": ready,
+        "controller_reached_running": running,
+        "controller_exit": rt.returncode,
+        "controller_output": rt_out,
+        "kill_wall_time": t_kill,
+        "running_rows": len(running_rows),
+        "max_abs_e_running_m": max((abs(float(r["e_m"])) for r in running_rows), default=None),
+        "final_phase": rows[-1]["phase"] if rows else None,
+        "final_faults": int(rows[-1]["faults"]) if rows else None,
+        "syncs_from_last_rig_frame_to_safe_rpdo": syncs_to_safe,
+        "all_rpdo_after_safe_are_safe": all(control_word(f[2]) == SAFE_CONTROL_WORD and setpoint(f[2]) == 0
+                                            for f in after_safe),
+        "frames_logged": len(frames),
+    }
+
+
+def sigterm_controller(rig: Path, results: Path, node_ids, track_s: float) -> dict:
+    recorder = BusRecorder(results / "bus_sigterm_controller.asc")
+    rig_proc = start_rig(rig)
+    try:
+        ready = rig_ready(recorder, node_ids, 120)
+        rt = start_controller(rig, 600.0, results / "telemetry_sigterm_controller.csv")
+        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        time.sleep(track_s)
+        rt.send_signal(signal.SIGTERM)
+        rt_out, _ = rt.communicate(timeout=60)
+        time.sleep(1.0)  # the rig answers the last SYNC
+        rig_proc.send_signal(signal.SIGINT)
+        rig_out, _ = rig_proc.communicate(timeout=60)
+    finally:
+        for p in (rig_proc,):
+            if p.poll() is None:
+                p.kill()
+        recorder.close()
+    frames = recorder.frames
+    rpdos = [f for f in frames if f[1] == VALVE_RPDO]
+    statuses = [f for f in frames if f[1] == VALVE_TPDO]
+    return {
+        "rig_ready": ready,
+        "controller_reached_running": running,
+        "controller_exit": rt.returncode,
+        "controller_output": rt_out,
+        "rig_output": rig_out,
+        "last_rpdo_control_word": control_word(rpdos[-1][2]) if rpdos else None,
+        "last_rpdo_setpoint": setpoint(rpdos[-1][2]) if rpdos else None,
+        "last_valve_status": (control_word(statuses[-1][2]) & 0xF) if statuses else None,
+        "frames_logged": len(frames),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rig", type=Path, required=True)
+    parser.add_argument("--results", type=Path, required=True)
+    parser.add_argument("--track-s", type=float, default=4.0)
+    args = parser.parse_args()
+    import ehservo._core as core
+
+    can_map = core.load_rig(str(args.rig)).can_map()
+    node_ids = [can_map[d]["node_id"] for d in ("valve", "position_sensor", "pressure_p1", "pressure_p2")]
+    started = time.monotonic()
+    out = {
+        "track_then_kill_rig": track_then_kill_rig(args.rig, args.results, node_ids, args.track_s),
+        "sigterm_controller": sigterm_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0)),
+        "wall_s": time.monotonic() - started,
+        "in_vm": os.environ.get("VCAN_VM") == "1",
+    }
+    (args.results / "hil.json").write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
