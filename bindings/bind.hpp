@@ -19,6 +19,9 @@ void bind_controllers(py::module_& m);
 void bind_sim(py::module_& m);
 void bind_can(py::module_& m);
 
+// Raises ehservo._core.ConfigError carrying every issue as (file, key, message).
+[[noreturn]] void raise_config_error(const std::vector<ConfigIssue>& issues);
+
 // A loaded scenario, or ConfigError with every issue.
 const CaseConfig& config_of(const py::object& config);
 

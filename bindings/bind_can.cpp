@@ -40,20 +40,6 @@ const char* phase_name(NodePhase p) {
   }
 }
 
-[[noreturn]] void raise_rig_error(const std::vector<ConfigIssue>& issues) {
-  std::string message = std::to_string(issues.size()) + (issues.size() == 1 ? " problem" : " problems") + ":";
-  py::list list;
-  for (const ConfigIssue& i : issues) {
-    message += "\n  " + i.str();
-    list.append(py::make_tuple(i.file, i.key, i.message));
-  }
-  py::object type = py::module_::import("ehservo._core").attr("ConfigError");
-  py::object exc = type(message);
-  exc.attr("issues") = list;
-  PyErr_SetObject(type.ptr(), exc.ptr());
-  throw py::error_already_set();
-}
-
 }  // namespace
 
 void bind_can(py::module_& m) {
@@ -94,7 +80,7 @@ void bind_can(py::module_& m) {
       "load_rig",
       [](const std::string& path, const ConfigOverrides& scenario_overrides) {
         RigLoadResult r = load_rig_file(path, scenario_overrides);
-        if (!r.issues.empty()) raise_rig_error(r.issues);
+        if (!r.issues.empty()) raise_config_error(r.issues);
         return *r.config;
       },
       py::arg("path"), py::arg("scenario_overrides") = ConfigOverrides{},

@@ -14,6 +14,8 @@ py::handle config_error_type() {
   return type;
 }
 
+}  // namespace
+
 [[noreturn]] void raise_config_error(const std::vector<ConfigIssue>& issues) {
   std::string message = std::to_string(issues.size()) + (issues.size() == 1 ? " problem" : " problems") + ":";
   py::list list;
@@ -27,20 +29,13 @@ py::handle config_error_type() {
   throw py::error_already_set();
 }
 
+namespace {
+
 py::dict to_dict(const CaseConfig& c) {
   CaseConfig copy = c;  // visit() takes non-const references
   DictWriter w;
   w.out["schema_version"] = kSchemaVersion;
-  w.out["name"] = copy.name;
-  w.out["description"] = copy.description;
-  w.section("simulation", copy.simulation);
-  w.section("metrics", copy.metrics);
-  w.section("plant", copy.plant);
-  w.section("initial_state", copy.initial_state);
-  w.section("disturbances", copy.disturbances);
-  w.section("trajectory", copy.trajectory);
-  w.section("controller_model", copy.controller_model);
-  w.section("parameter_box", copy.parameter_box);
+  copy.visit(w);
   py::dict controllers;
   for (ControllerSpec& spec : copy.controllers) {
     DictWriter cw;

@@ -94,6 +94,22 @@ struct CaseConfig {
   ParameterBox parameter_box;
   std::vector<ControllerSpec> controllers;
 
+  // The scenario's own keys, in file order; the controllers are read apart
+  // (their tables differ by type).
+  template <class V>
+  void visit(V& v) {
+    v("name", name);
+    v("description", description);
+    v.section("simulation", simulation);
+    v.section("metrics", metrics);
+    v.section("plant", plant);
+    v.section("initial_state", initial_state);
+    v.section("disturbances", disturbances);
+    v.section("trajectory", trajectory);
+    v.section("controller_model", controller_model);
+    v.section("parameter_box", parameter_box);
+  }
+
   const ControllerSpec* find(const std::string& key) const noexcept {
     for (const auto& c : controllers)
       if (c.key == key) return &c;
@@ -604,16 +620,7 @@ inline LoadResult load_case_text(const std::string& text, const std::string& fil
   else if (v->as_integer()->get() != kSchemaVersion)
     r.error("schema_version", std::to_string(v->as_integer()->get()) + " is not supported; this build reads " +
                                   std::to_string(kSchemaVersion));
-  r("name", c.name);
-  r("description", c.description);
-  r.section("simulation", c.simulation);
-  r.section("metrics", c.metrics);
-  r.section("plant", c.plant);
-  r.section("initial_state", c.initial_state);
-  r.section("disturbances", c.disturbances);
-  r.section("trajectory", c.trajectory);
-  r.section("controller_model", c.controller_model);
-  r.section("parameter_box", c.parameter_box);
+  c.visit(r);
   detail::read_controllers(root, file, c, out.issues);
   r.finish({"schema_version", "controllers"});
   // Fields that failed to read keep their (valid) defaults, so the bounds of
