@@ -238,13 +238,16 @@ int main(int argc, char** argv) {
       row.z3 = d.z3;
     } else {
       // read: sample the in-process plant; update: the controller; write: hold u over the period.
-      const Reference r = evaluate(rig.scenario.trajectory, t);
-      const Measurement y = sim_plant.measure(t);
-      const Scalar u = std::visit([&](auto& c) { return c.update(t, r, y); }, controller);
+      // The simulated plant advances one period per iteration, so its time is k·h whatever the
+      // wall clock did (an overrun delays the simulation, it does not skip plant time).
+      const Scalar ts = static_cast<Scalar>(k) * period_s;
+      const Reference r = evaluate(rig.scenario.trajectory, ts);
+      const Measurement y = sim_plant.measure(ts);
+      const Scalar u = std::visit([&](auto& c) { return c.update(ts, r, y); }, controller);
       const ControllerDiagnostics& d = std::visit([](auto& c) -> const ControllerDiagnostics& { return c.diagnostics(); },
                                                   controller);
-      sim_plant.hold(u, t);
-      row.t_run = t;
+      sim_plant.hold(u, ts);
+      row.t_run = ts;
       row.x1d = r.x;
       row.x1 = y.position_m;
       row.x2 = y.velocity_m_s;

@@ -135,6 +135,9 @@ def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> d
         "kill_wall_time": t_kill,
         "running_rows": len(running_rows),
         "max_abs_e_running_m": max((abs(float(r["e_m"])) for r in running_rows), default=None),
+        "rms_e_running_m": (sum(float(r["e_m"]) ** 2 for r in running_rows) / len(running_rows)) ** 0.5
+        if running_rows else None,
+        "faults_while_tracking": sorted({int(r["faults"]) for r in running_rows}),
         "final_phase": rows[-1]["phase"] if rows else None,
         "final_faults": int(rows[-1]["faults"]) if rows else None,
         "syncs_from_last_rig_frame_to_safe_rpdo": syncs_to_safe,
