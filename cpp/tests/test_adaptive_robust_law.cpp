@@ -11,15 +11,9 @@
 using namespace ehservo;
 using ehservo_test::rel;
 using ehservo_test::SeededUniform;
+using ehservo_test::table2_box;
 
 namespace {
-
-ParameterBox table2_box() {
-  ParameterBox b;
-  b.min << 1.3, 1.7e6, 1e-5, 0.12;
-  b.max << 1.7, 2.5e6, 1.8e-5, 0.28;
-  return b;
-}
 
 HydraulicTerms terms_at(double x, double p1, double p2) {
   Measurement y;

@@ -13,16 +13,9 @@ using ehservo::DiscontinuousProjection;
 using ehservo::ParameterBox;
 using ehservo::ParameterVector;
 using ehservo_test::SeededUniform;
+using ehservo_test::table2_box;
 
 namespace {
-
-// Table 2 (Cases 1, 2).
-ParameterBox table2_box() {
-  ParameterBox b;
-  b.min << 1.3, 1.7e6, 1e-5, 0.12;
-  b.max << 1.7, 2.5e6, 1.8e-5, 0.28;
-  return b;
-}
 
 // Distance of each component to [min_i, max_i]; 0 inside.
 ParameterVector distance_to_box(const ParameterBox& b, const ParameterVector& x) {

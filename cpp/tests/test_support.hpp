@@ -8,6 +8,8 @@
 #include <limits>
 #include <random>
 
+#include "ehservo/discontinuous_projection.hpp"
+
 // |a − b| ≤ tol, printing both values on failure.
 #define CHECK_NEAR(a, b, tol)                                             \
   do {                                                                    \
@@ -44,5 +46,13 @@ class SeededUniform {
  private:
   std::mt19937_64 rng_;
 };
+
+// The θ box of Table 2 (Cases 1, 2).
+inline ehservo::ParameterBox table2_box() {
+  ehservo::ParameterBox b;
+  b.min << 1.3, 1.7e6, 1e-5, 0.12;
+  b.max << 1.7, 2.5e6, 1.8e-5, 0.28;
+  return b;
+}
 
 }  // namespace ehservo_test
