@@ -167,10 +167,16 @@ class AdaptiveEstimates {
   Network2 nn2_;
 };
 
+// √φ2 of (37): the bound on |Δ2| = |θ̃1·x2 − W̃1ᵀh + ε + d1|.
+inline Scalar uncertainty_bound2(const RobustGainParams& r, Scalar theta1_error_bound, Scalar x2,
+                                 Scalar network_error_term) noexcept {
+  return theta1_error_bound * std::abs(x2) + network_error_term + r.delta1;
+}
+
 // ks2 of (37).
 inline Scalar robust_gain_ks2(const RobustGainParams& r, Scalar theta1_error_bound, Scalar x2,
                               Scalar network_error_term) noexcept {
-  const Scalar bound = theta1_error_bound * std::abs(x2) + network_error_term + r.delta1;
+  const Scalar bound = uncertainty_bound2(r, theta1_error_bound, x2, network_error_term);
   return bound * bound / (4 * r.sigma1_m2_s3);  // φ2/(4σ1)
 }
 

@@ -86,7 +86,7 @@ class ArcEsoNn {
     const Network1::Vector h1_dot = net1.hidden_slope(X1).cwiseProduct(X1_dot);
     const Scalar nn1_dot = nn ? net1.weight_rate(h1, z2).dot(h1) + net1.weights().dot(h1_dot) : 0;
     // ks2 = b²/(4σ1), b = |θ̃1|max·|x2| + w̄1·‖h‖ + δ1 (37); |θ̃1|max moves with θ̂1.
-    const Scalar bound2 = th_err[0] * std::abs(x2) + w1_term + rb.delta1;
+    const Scalar bound2 = uncertainty_bound2(rb, th_err[0], x2, w1_term);
     const Scalar err_dot = (th[0] - est_.box().min[0] >= est_.box().max[0] - th[0]) ? theta1_dot : -theta1_dot;
     const Scalar bound2_dot = err_dot * std::abs(x2) + th_err[0] * (x2 >= 0 ? x2_dot : -x2_dot) +
                               (nn && h1_norm > 0 ? rb.w1_error_bound * h1.dot(h1_dot) / h1_norm : 0);
