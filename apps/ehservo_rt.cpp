@@ -24,6 +24,24 @@
 #include "ehservo/realtime_loop.hpp"
 #include "ehservo/socketcan_transport.hpp"
 
+#ifdef EHSERVO_COUNT_ALLOCATIONS
+// A build that counts every operator new while the loop runs (bench/: "no
+// heap allocation after start-up"). Not the shipped binary.
+#include <atomic>
+#include <new>
+namespace {
+std::atomic<bool> g_counting{false};
+std::atomic<unsigned long long> g_allocations{0};
+}  // namespace
+void* operator new(std::size_t n) {
+  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (void* p = std::malloc(n ? n : 1)) return p;
+  throw std::bad_alloc();
+}
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+#endif
+
 namespace {
 
 volatile std::sig_atomic_t g_stop = 0;
@@ -38,6 +56,7 @@ struct Options {
   std::string can;
   std::string log;
   double duration_s = 10.0;
+  double period_s = 0;  // --sim only: a loop period other than the rig's SYNC period
   bool sim = false;
   bool require_rt = false;
   int priority = 80;
@@ -46,7 +65,7 @@ struct Options {
 [[noreturn]] void usage_error(const std::string& message) {
   std::fprintf(stderr, "ehservo-rt: error: %s\n", message.c_str());
   std::fprintf(stderr,
-               "usage: ehservo-rt --config RIG.toml (--can IFACE | --sim) [--duration S] [--log FILE] "
+               "usage: ehservo-rt --config RIG.toml (--can IFACE | --sim [--period S]) [--duration S] [--log FILE] "
                "[--require-rt] [--priority N]\n");
   std::exit(kExitUsage);
 }
@@ -71,6 +90,7 @@ Options parse(int argc, char** argv) {
     else if (a == "--log") o.log = value("--log");
     else if (a == "--duration") o.duration_s = parse_number("--duration", value("--duration"));
     else if (a == "--priority") o.priority = static_cast<int>(parse_number("--priority", value("--priority")));
+    else if (a == "--period") o.period_s = parse_number("--period", value("--period"));
     else if (a == "--sim") o.sim = true;
     else if (a == "--require-rt") o.require_rt = true;
     else if (a == "-h" || a == "--help") {
@@ -84,6 +104,8 @@ Options parse(int argc, char** argv) {
   if (o.sim == !o.can.empty()) usage_error("give exactly one of --can IFACE and --sim");
   if (!(o.duration_s > 0) || o.duration_s > 86400) usage_error("--duration must lie in (0, 86400] s");
   if (o.priority < 1 || o.priority > 99) usage_error("--priority must lie in [1, 99]");
+  if (o.period_s != 0 && !o.sim) usage_error("--period is for --sim only: on the bus the period is the SYNC period");
+  if (o.period_s != 0 && !(o.period_s >= 1e-5 && o.period_s <= 1.0)) usage_error("--period must lie in [1e-5, 1] s");
   return o;
 }
 
@@ -140,7 +162,7 @@ int main(int argc, char** argv) {
     return kExitUsage;
   }
   const RigConfig& rig = *loaded.config;
-  const double period_s = rig.can.bus.sync_period_s;
+  const double period_s = opt.period_s != 0 ? opt.period_s : rig.can.bus.sync_period_s;
   const auto period_ns = static_cast<std::int64_t>(period_s * 1e9 + 0.5);
   const auto periods = static_cast<std::size_t>(opt.duration_s / period_s + 0.5);
 
@@ -165,7 +187,11 @@ int main(int argc, char** argv) {
   const ControllerSpec& spec = *rig.scenario.find(rig.controller);
   AnyController controller = make_controller(rig.scenario, spec, period_s);  // --sim only; the node has its own
   const AsymmetricCylinder plant = make_plant(rig.scenario);
-  SampledPlant sim_plant(plant, rig.scenario.initial_state.plant_state(), rig.scenario.simulation);
+  SimulationParams sim_params = rig.scenario.simulation;  // the plant keeps its RK4 step at any loop period
+  const double plant_step = sim_params.controller_period_s / sim_params.plant_substeps;
+  sim_params.controller_period_s = period_s;
+  sim_params.plant_substeps = std::max(1, static_cast<int>(std::lround(period_s / plant_step)));
+  SampledPlant sim_plant(plant, rig.scenario.initial_state.plant_state(), sim_params);
   std::vector<TelemetryRow> telemetry(periods);
   auto histogram = std::make_unique<LatencyHistogram>();
 
@@ -186,6 +212,9 @@ int main(int argc, char** argv) {
   std::fflush(stdout);
 
   // The loop: read → update → write → sleep to the next absolute deadline.
+#ifdef EHSERVO_COUNT_ALLOCATIONS
+  g_counting = true;
+#endif
   PeriodicClock clock(period_ns);
   std::uint64_t bus_errors = 0, tx_busy = 0, read_limit_hits = 0;
   std::size_t k = 0;
@@ -265,6 +294,10 @@ int main(int argc, char** argv) {
     }
   }
 
+#ifdef EHSERVO_COUNT_ALLOCATIONS
+  g_counting = false;
+  std::printf("heap allocations in the loop: %llu\n", g_allocations.load());
+#endif
   // Shutdown: the valve to its safe state first, then the report.
   if (node) {
     out.clear();
