@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-fuzz test-python vm-prepare setup
+.PHONY: reproduce test test-cpp test-fuzz test-python vm-prepare bench setup
 
 OUT ?= out
 
@@ -35,6 +35,10 @@ test-fuzz:
 	build/fuzz/fuzz_controller_node -runs=200000 -seed=1 -print_final_stats=1 build/fuzz/corpus cpp/fuzz/corpus \
 	  > build/fuzz/fuzz.log 2>&1 || { tail -60 build/fuzz/fuzz.log; exit 1; }
 	tail -7 build/fuzz/fuzz.log
+
+# The benchmarks: bench/results.json and bench/results.md (about 5 minutes).
+bench: setup
+	.venv/bin/python bench/run_bench.py
 
 test-python:
 	.venv/bin/python -m pytest

@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(cmake ninja-build g++ make libeigen3-dev libtomlplusplus-dev doctest-dev clang libclang-rt-14-dev)
+APT_PACKAGES=(cmake ninja-build g++ make libeigen3-dev libtomlplusplus-dev doctest-dev clang libclang-rt-14-dev libbenchmark-dev valgrind rt-tests)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
