@@ -134,8 +134,21 @@ class AsymmetricCylinder {
     return std::max(p_.volume_v02_m3 - p_.area_a2_m2 * x, 0.01 * p_.volume_v02_m3);
   }
 
+  // d1(t), d2(t) of eq. (6): the only place the plant's right-hand side
+  // depends on time.
+  struct DisturbanceValues {
+    Scalar d1 = 0;
+    Scalar d2 = 0;
+  };
+  DisturbanceValues disturbances_at(Scalar t) const noexcept { return {d_.d1_m_s2(t), d_.d2_m_s3(t)}; }
+
   // ṡ = f(s, u, t). Allocates nothing, never throws.
   PlantVector derivative(const PlantState& s, Scalar u, Scalar t) const noexcept {
+    return derivative(s, u, disturbances_at(t));
+  }
+
+  // ṡ = f(s, u, t) with d1(t), d2(t) already evaluated.
+  PlantVector derivative(const PlantState& s, Scalar u, const DisturbanceValues& dist) const noexcept {
     const Scalar x = s.position(), v = s.velocity(), p1 = s.p1(), p2 = s.p2();
     const Scalar A1 = p_.area_a1_m2, A2 = p_.area_a2_m2, m = p_.mass_kg, be = p_.bulk_modulus_pa;
     const Scalar Ci = p_.internal_leakage_m3_per_s_pa;
@@ -144,14 +157,14 @@ class AsymmetricCylinder {
     PlantVector ds;
     ds[0] = v;
     // eq. (3): A1·p1 − A2·p2 = m·ẍ + b·ẋ + f; d1 of eq. (6) enters as m·d1.
-    ds[1] = (A1 * p1 - A2 * p2 - resistive_force(s)) / m + d_.d1_m_s2(t);
+    ds[1] = (A1 * p1 - A2 * p2 - resistive_force(s)) / m + dist.d1;
     // eq. (1), with the external leakage of f2 in −Ce_i·p_i.
     const Scalar leak = Ci * (p1 - p2);
     ds[2] = be / volume1(x) * (-A1 * v - leak - p_.unmodelled.external_leakage_1_m3_per_s_pa * p1 + q.q1);
     ds[3] = be / volume2(x) * (A2 * v + leak - p_.unmodelled.external_leakage_2_m3_per_s_pa * p2 - q.q2);
     // d2 of eq. (6) enters as a flow disturbance into chamber 1 sized so that
     // ẋ3 = (A1·ṗ1 − A2·ṗ2)/m gains exactly d2.
-    ds[2] += m * d_.d2_m_s3(t) / A1;
+    ds[2] += m * dist.d2 / A1;
     // Cavitation: a chamber at vacuum cannot be pulled lower.
     if (p1 <= kCavitationPressurePa && ds[2] < 0) ds[2] = 0;
     if (p2 <= kCavitationPressurePa && ds[3] < 0) ds[3] = 0;
@@ -166,16 +179,20 @@ class AsymmetricCylinder {
     return ds;
   }
 
-  // One classic fourth-order Runge-Kutta step of length h with u held.
+  // One classic fourth-order Runge-Kutta step of length h with u held. The
+  // four stages need the disturbances at three instants only (k2 and k3 share
+  // t + h/2): evaluated once each, the sines are a quarter fewer.
   void step_rk4(PlantState& s, Scalar u, Scalar t, Scalar h) const noexcept {
+    const DisturbanceValues d_start = disturbances_at(t), d_mid = disturbances_at(t + 0.5 * h),
+                            d_end = disturbances_at(t + h);
     PlantState k;
-    const PlantVector k1 = derivative(s, u, t);
+    const PlantVector k1 = derivative(s, u, d_start);
     k.q = s.q + 0.5 * h * k1;
-    const PlantVector k2 = derivative(k, u, t + 0.5 * h);
+    const PlantVector k2 = derivative(k, u, d_mid);
     k.q = s.q + 0.5 * h * k2;
-    const PlantVector k3 = derivative(k, u, t + 0.5 * h);
+    const PlantVector k3 = derivative(k, u, d_mid);
     k.q = s.q + h * k3;
-    const PlantVector k4 = derivative(k, u, t + h);
+    const PlantVector k4 = derivative(k, u, d_end);
     s.q += (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4);
   }
 
