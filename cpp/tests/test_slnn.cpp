@@ -82,6 +82,8 @@ TEST_CASE("SLNN: hidden() applies h(X_j / B_j) node by node, with the first N bo
   const auto out2 = nn2.hidden(X2);
   CHECK(out2.head<6>() == out1);
   CHECK(out2[6] == rel(3.0 / (1 + std::exp(-0.7 * 0.09 / 0.18)) - 1.2, 1e-14));
+  // X2 = [X1; z3]: extending h(X1) by the z3 node is h(X2), to the bit.
+  CHECK(nn2.hidden_extending(out1, 0.09) == out2);
 }
 
 TEST_CASE("SLNN: output() is W_hat' h (19), starting from the initial weights") {

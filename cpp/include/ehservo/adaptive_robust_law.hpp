@@ -141,6 +141,12 @@ class AdaptiveEstimates {
   const Network1& network1() const noexcept { return nn1_; }
   const Network2& network2() const noexcept { return nn2_; }
 
+  // h(X2) for X2 = [X1; z3], given h(X1): both networks are built from the
+  // same activation and input bounds, so only the z3 node is evaluated.
+  Network2::Vector hidden2(const Network1::Vector& h1, Scalar z3) const noexcept {
+    return nn2_.hidden_extending(h1, z3);
+  }
+
   // θ̂̇ = Proj(Γθ·τ) of (14), without applying it (zero with adaptation off).
   ParameterVector theta_rate(const ParameterVector& tau) const noexcept {
     return adaptation_ ? projection_.rate(theta_, rate_theta_.cwiseProduct(tau)) : ParameterVector::Zero();

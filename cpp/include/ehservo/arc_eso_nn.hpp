@@ -96,9 +96,7 @@ class ArcEsoNn {
 
     const HydraulicTerms hy = hydraulic_terms(model_, y);
     const Scalar z3 = hy.x3 - alpha2;
-    Network2::Vector X2;
-    X2 << X1, z3;
-    const Network2::Vector h2 = est_.network2().hidden(X2);
+    const Network2::Vector h2 = est_.hidden2(h1, z3);  // h(X2), X2 = [X1; z3]
     const Scalar nn2 = nn ? est_.network2().output(h2) : 0;
     const PressureLoopOutput pl =
         pressure_loop_control(hy, x2, alpha2_dot, z3, nn2 + eso_.disturbance(), th, th_err, est_.box().min[3], a.k3,

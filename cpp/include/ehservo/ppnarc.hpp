@@ -72,12 +72,13 @@ class Ppnarc {
     const Scalar x2 = y.velocity_m_s;
     const Scalar z2 = x2 - filter1_.value();  // eq. (26)
 
+    // The networks' hidden layers only when they are on (PPARC, PPRC skip them).
+    const bool nn = est_.networks();
     Network1::Vector X1;
     X1 << 1, r.x, r.v, r.a, z1, z2;  // NN input of (16)
-    const Network1::Vector h1 = est_.network1().hidden(X1);
+    const Network1::Vector h1 = nn ? est_.network1().hidden(X1) : Network1::Vector::Zero();
     const ParameterVector& th = est_.theta();
     const ParameterVector th_err = est_.box().max_error(th);
-    const bool nn = est_.networks();
     const Scalar nn1 = nn ? est_.network1().output(h1) : 0;  // Ŵ1ᵀh(X1), (19)
     const Scalar ks2 = robust_gain_ks2(a.robust, th_err[0], x2, nn ? a.robust.w1_error_bound * h1.norm() : 0);
     // eq. (29): α2 = θ̂1·x2 − Ŵ1ᵀh(X1) + α̇1f − k2·z2 − ks2·z2. With (6) and
@@ -89,9 +90,7 @@ class Ppnarc {
 
     const HydraulicTerms hy = hydraulic_terms(model_, y);
     const Scalar z3 = hy.x3 - filter2_.value();  // eq. (31)
-    Network2::Vector X2;
-    X2 << X1, z3;
-    const Network2::Vector h2 = est_.network2().hidden(X2);
+    const Network2::Vector h2 = nn ? est_.hidden2(h1, z3) : Network2::Vector::Zero();  // h(X2), X2 = [X1; z3]
     const Scalar nn2 = nn ? est_.network2().output(h2) : 0;  // Ŵ2ᵀh(X2)
     const PressureLoopOutput pl =
         pressure_loop_control(hy, x2, alpha2f_dot, z3, nn2, th, th_err, est_.box().min[3], a.k3, a.robust,

@@ -81,6 +81,16 @@ class SingleHiddenLayerNetwork {
     return out;
   }
 
+  // h([X_head; x_last]) from h(X_head) already computed by a network of the
+  // same activation and bounds: X2 = [X1; z3] (16), so W2's first six nodes
+  // are W1's and only the last one is new.
+  Vector hidden_extending(const Eigen::Matrix<Scalar, N - 1, 1>& head_hidden, Scalar x_last) const noexcept {
+    Vector out;
+    out.template head<N - 1>() = head_hidden;
+    out[N - 1] = h_(scale_[N - 1] * x_last);
+    return out;
+  }
+
   // ∂h_j/∂X_j, node by node (for the time derivative of h(X(t))).
   Vector hidden_slope(const Vector& x) const noexcept {
     Vector out;
