@@ -254,7 +254,7 @@ Trace simulate_fresh(const CaseConfig& c, Controller& ctrl, double duration_s) {
 bool bit_identical(const Trace& a, const Trace& b) {
   return a.data.rows() == b.data.rows() && a.rows_written == b.rows_written && a.diverged == b.diverged &&
          a.funnel_clips == b.funnel_clips &&
-         std::memcmp(a.data.data(), b.data.data(), sizeof(double) * static_cast<std::size_t>(a.data.size())) == 0;
+         std::memcmp(a.data.data(), b.data.data(), sizeof(double) * kTraceChannelCount * a.rows_written) == 0;
 }
 
 }  // namespace

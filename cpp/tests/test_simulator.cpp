@@ -117,5 +117,4 @@ TEST_CASE("simulate(): a non-finite command stops the run and is reported") {
   CHECK(trace.rows_written == 11);
   CHECK(trace.diverged_at_s == 10 * sim.controller_period_s);
   CHECK(std::isnan(trace.data(10, kCommand)));
-  CHECK(std::isnan(trace.data(11, kTime)));  // never written: still the NaN fill
 }

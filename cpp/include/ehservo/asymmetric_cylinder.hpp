@@ -179,12 +179,18 @@ class AsymmetricCylinder {
     return ds;
   }
 
-  // One classic fourth-order Runge-Kutta step of length h with u held. The
-  // four stages need the disturbances at three instants only (k2 and k3 share
-  // t + h/2): evaluated once each, the sines are a quarter fewer.
+  // One classic fourth-order Runge-Kutta step of length h with u held.
   void step_rk4(PlantState& s, Scalar u, Scalar t, Scalar h) const noexcept {
-    const DisturbanceValues d_start = disturbances_at(t), d_mid = disturbances_at(t + 0.5 * h),
-                            d_end = disturbances_at(t + h);
+    step_rk4(s, u, t, h, disturbances_at(t));
+  }
+
+  // As above, with d1, d2 at t given: those the previous step returned, so a
+  // run of steps evaluates the sines at two instants per step, not three (k2
+  // and k3 share t + h/2, k4's instant is the next step's start). Returns d1,
+  // d2 at t + h.
+  DisturbanceValues step_rk4(PlantState& s, Scalar u, Scalar t, Scalar h,
+                             const DisturbanceValues& d_start) const noexcept {
+    const DisturbanceValues d_mid = disturbances_at(t + 0.5 * h), d_end = disturbances_at(t + h);
     PlantState k;
     const PlantVector k1 = derivative(s, u, d_start);
     k.q = s.q + 0.5 * h * k1;
@@ -194,6 +200,7 @@ class AsymmetricCylinder {
     k.q = s.q + h * k3;
     const PlantVector k4 = derivative(k, u, d_end);
     s.q += (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4);
+    return d_end;
   }
 
  private:

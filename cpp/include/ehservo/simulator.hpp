@@ -4,7 +4,8 @@
 // never by accumulation) the sensor is read, the controller computes u_k, a
 // trace row is written, and the plant is integrated over [t_k, t_k + h] by
 // `plant_substeps` classic RK4 steps with u_{k−d} held (zero-order hold; d =
-// input_delay_periods, u = 0 before the first command arrives). The
+// input_delay_periods, u = 0 before the first command arrives; each step
+// starts from the disturbances the previous one ended with). The
 // controller advances its own states inside update() (each controller
 // documents how). Nothing depends on wall time or on threads, so the same
 // inputs give bit-identical traces.
@@ -91,8 +92,10 @@ struct Trace {
   Scalar diverged_at_s = 0;
   std::uint64_t funnel_clips = 0;
 
-  // Setup: the only allocation of a simulation.
-  void allocate(Eigen::Index rows) { data.setConstant(rows, kTraceChannelCount, ControllerDiagnostics::kNone); }
+  // Setup: the only allocation of a simulation. Rows past rows_written are
+  // left unwritten: filling 20 MB the run overwrites anyway cost a Case 2
+  // run a fifth of its time.
+  void allocate(Eigen::Index rows) { data.resize(rows, kTraceChannelCount); }
 };
 
 inline void write_row(Trace& trace, Eigen::Index k, Scalar t, const Reference& r, const PlantState& s,
@@ -155,9 +158,10 @@ class SampledPlant {
     const int slots = delay_ + 1;
     pending_[k_ % slots] = u;
     const Scalar applied = k_ >= delay_ ? pending_[(k_ - delay_) % slots] : 0;
+    if (k_ == 0) disturbances_ = plant_.disturbances_at(t);
     ++k_;
     const Scalar hs = h_ / substeps_;
-    for (int i = 0; i < substeps_; ++i) plant_.step_rk4(state_, applied, t + i * hs, hs);
+    for (int i = 0; i < substeps_; ++i) disturbances_ = plant_.step_rk4(state_, applied, t + i * hs, hs, disturbances_);
     return applied;
   }
 
@@ -173,6 +177,7 @@ class SampledPlant {
   int delay_;
   std::int64_t k_ = 0;
   Scalar pending_[kMaxInputDelayPeriods + 1] = {};  // a ring by k mod (d + 1)
+  AsymmetricCylinder::DisturbanceValues disturbances_;  // d1, d2 where the last step ended
 };
 
 // Runs the closed loop from `initial` for sim.samples() samples into the
