@@ -157,7 +157,7 @@ TEST_CASE("config: a missing key or table is rejected, naming it") {
 TEST_CASE("config: a value of the wrong type is rejected, naming the key") {
   CHECK_ISSUE(load_edited(replaced(case1_text(), "bulk_modulus_pa = 2e8", "bulk_modulus_pa = \"2e8\"")),
               "plant.bulk_modulus_pa", "expected a number, got a string");
-  CHECK_ISSUE(load_edited(replaced(case1_text(), "plant_substeps = 2", "plant_substeps = 2.5")),
+  CHECK_ISSUE(load_edited(replaced(case1_text(), "plant_substeps = 1", "plant_substeps = 1.5")),
               "simulation.plant_substeps", "expected an integer");
   CHECK_ISSUE(load_edited(replaced(case1_text(), "networks = true", "networks = 1")), "controllers.C1.networks",
               "expected true or false");
