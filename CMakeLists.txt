@@ -9,6 +9,13 @@ option(EHSERVO_BUILD_BENCH "Build the benchmarks (Google Benchmark, callgrind dr
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 
+# Our own targets (not a project that adds this directory): nothing here
+# reads libm's errno (results are checked with isfinite), and without it
+# sqrt is one instruction. Same bits, a Case 2 run 4 % faster.
+if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+  add_compile_options(-fno-math-errno)
+endif()
+
 # The real-time library: headers only, on Eigen.
 add_library(ehservo INTERFACE)
 add_library(ehservo::ehservo ALIAS ehservo)

@@ -26,8 +26,8 @@ void bind_plant(py::module_& m) {
             if (!(h > 0)) throw py::value_error("h_s must be > 0");
             PlantState s;
             s.q = state;
-            AsymmetricCylinder::DisturbanceValues d = p.disturbances_at(t);
-            for (int i = 0; i < substeps; ++i) d = p.step_rk4(s, u, t + i * h / substeps, h / substeps, d);
+            DisturbanceGrid d(p.disturbances(), h / substeps);
+            for (int i = 0; i < substeps; ++i) p.step_rk4(s, u, h / substeps, d.step(t + i * h / substeps));
             return PlantVector(s.q);
           },
           py::arg("state"), py::arg("u"), py::arg("t_s"), py::arg("h_s"), py::arg("substeps") = 1,

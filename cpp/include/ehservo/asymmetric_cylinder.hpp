@@ -134,17 +134,11 @@ class AsymmetricCylinder {
     return std::max(p_.volume_v02_m3 - p_.area_a2_m2 * x, 0.01 * p_.volume_v02_m3);
   }
 
-  // d1(t), d2(t) of eq. (6): the only place the plant's right-hand side
-  // depends on time.
-  struct DisturbanceValues {
-    Scalar d1 = 0;
-    Scalar d2 = 0;
-  };
-  DisturbanceValues disturbances_at(Scalar t) const noexcept { return {d_.d1_m_s2(t), d_.d2_m_s3(t)}; }
+  const Disturbances& disturbances() const noexcept { return d_; }
 
   // ṡ = f(s, u, t). Allocates nothing, never throws.
   PlantVector derivative(const PlantState& s, Scalar u, Scalar t) const noexcept {
-    return derivative(s, u, disturbances_at(t));
+    return derivative(s, u, d_.at(t));
   }
 
   // ṡ = f(s, u, t) with d1(t), d2(t) already evaluated.
@@ -181,26 +175,21 @@ class AsymmetricCylinder {
 
   // One classic fourth-order Runge-Kutta step of length h with u held.
   void step_rk4(PlantState& s, Scalar u, Scalar t, Scalar h) const noexcept {
-    step_rk4(s, u, t, h, disturbances_at(t));
+    step_rk4(s, u, h, StepDisturbances::at(d_, t, h));
   }
 
-  // As above, with d1, d2 at t given: those the previous step returned, so a
-  // run of steps evaluates the sines at two instants per step, not three (k2
-  // and k3 share t + h/2, k4's instant is the next step's start). Returns d1,
-  // d2 at t + h.
-  DisturbanceValues step_rk4(PlantState& s, Scalar u, Scalar t, Scalar h,
-                             const DisturbanceValues& d_start) const noexcept {
-    const DisturbanceValues d_mid = disturbances_at(t + 0.5 * h), d_end = disturbances_at(t + h);
+  // As above, with d1, d2 at the step's instants given (a DisturbanceGrid's
+  // step, in a fixed-step run); k2 and k3 share the midpoint's.
+  void step_rk4(PlantState& s, Scalar u, Scalar h, const StepDisturbances& d) const noexcept {
     PlantState k;
-    const PlantVector k1 = derivative(s, u, d_start);
+    const PlantVector k1 = derivative(s, u, d.start);
     k.q = s.q + 0.5 * h * k1;
-    const PlantVector k2 = derivative(k, u, d_mid);
+    const PlantVector k2 = derivative(k, u, d.mid);
     k.q = s.q + 0.5 * h * k2;
-    const PlantVector k3 = derivative(k, u, d_mid);
+    const PlantVector k3 = derivative(k, u, d.mid);
     k.q = s.q + h * k3;
-    const PlantVector k4 = derivative(k, u, d_end);
+    const PlantVector k4 = derivative(k, u, d.end);
     s.q += (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4);
-    return d_end;
   }
 
  private:

@@ -4,8 +4,8 @@
 // never by accumulation) the sensor is read, the controller computes u_k, a
 // trace row is written, and the plant is integrated over [t_k, t_k + h] by
 // `plant_substeps` classic RK4 steps with u_{k−d} held (zero-order hold; d =
-// input_delay_periods, u = 0 before the first command arrives; each step
-// starts from the disturbances the previous one ended with). The
+// input_delay_periods, u = 0 before the first command arrives; the
+// disturbances along the steps from a DisturbanceGrid). The
 // controller advances its own states inside update() (each controller
 // documents how). Nothing depends on wall time or on threads, so the same
 // inputs give bit-identical traces.
@@ -140,7 +140,9 @@ class SampledPlant {
         state_(initial),
         h_(sim.controller_period_s),
         substeps_(sim.plant_substeps),
-        delay_(sim.input_delay_periods) {}
+        delay_(sim.input_delay_periods),
+        hs_(h_ / substeps_),
+        disturbances_(plant.disturbances(), hs_) {}
 
   Measurement measure(Scalar t) noexcept {
     Measurement y;
@@ -155,13 +157,12 @@ class SampledPlant {
   // reaches the valve over [t, t + h] is u_{k−d} (0 before the first one).
   // Returns that command.
   Scalar hold(Scalar u, Scalar t) noexcept {
-    const int slots = delay_ + 1;
-    pending_[k_ % slots] = u;
-    const Scalar applied = k_ >= delay_ ? pending_[(k_ - delay_) % slots] : 0;
-    if (k_ == 0) disturbances_ = plant_.disturbances_at(t);
-    ++k_;
-    const Scalar hs = h_ / substeps_;
-    for (int i = 0; i < substeps_; ++i) disturbances_ = plant_.step_rk4(state_, applied, t + i * hs, hs, disturbances_);
+    // The ring holds u_{k−d} … u_k; u_{k−d} sits in the slot after u_k's
+    // (zero until the first command has gone round).
+    pending_[slot_] = u;
+    slot_ = slot_ == delay_ ? 0 : slot_ + 1;
+    const Scalar applied = pending_[slot_];
+    for (int i = 0; i < substeps_; ++i) plant_.step_rk4(state_, applied, hs_, disturbances_.step(t + i * hs_));
     return applied;
   }
 
@@ -175,9 +176,10 @@ class SampledPlant {
   Scalar h_;
   int substeps_;
   int delay_;
-  std::int64_t k_ = 0;
-  Scalar pending_[kMaxInputDelayPeriods + 1] = {};  // a ring by k mod (d + 1)
-  AsymmetricCylinder::DisturbanceValues disturbances_;  // d1, d2 where the last step ended
+  int slot_ = 0;  // u_k's slot: k mod (d + 1)
+  Scalar pending_[kMaxInputDelayPeriods + 1] = {};  // a ring of d + 1 commands
+  Scalar hs_;  // the RK4 step
+  DisturbanceGrid disturbances_;
 };
 
 // Runs the closed loop from `initial` for sim.samples() samples into the
