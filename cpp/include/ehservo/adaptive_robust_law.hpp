@@ -173,6 +173,14 @@ class AdaptiveEstimates {
   Network2 nn2_;
 };
 
+// w̄·‖h(X)‖, the networks' share of the bounds √φ2 (37) and √φ3 (43).
+// With w̄ = 0 (the shipped choice) the norm is not evaluated: its square
+// root sat on the path from the measurement to u.
+template <int N>
+Scalar network_error_term(Scalar weight_error_bound, const Eigen::Matrix<Scalar, N, 1>& hidden) noexcept {
+  return weight_error_bound != 0 ? weight_error_bound * hidden.norm() : 0;
+}
+
 // √φ2 of (37): the bound on |Δ2| = |θ̃1·x2 − W̃1ᵀh + ε + d1|.
 inline Scalar uncertainty_bound2(const RobustGainParams& r, Scalar theta1_error_bound, Scalar x2,
                                  Scalar network_error_term) noexcept {

@@ -71,8 +71,9 @@ class ArcEsoNn {
     const ParameterVector th_err = est_.box().max_error(th);
     const bool nn = est_.networks();
     const Scalar nn1 = nn ? net1.output(h1) : 0;
-    const Scalar h1_norm = h1.norm();
-    const Scalar w1_term = nn ? rb.w1_error_bound * h1_norm : 0;
+    // ‖h(X1)‖ only where w̄1 weighs it (as network_error_term); 0 otherwise.
+    const Scalar h1_norm = nn && rb.w1_error_bound != 0 ? h1.norm() : 0;
+    const Scalar w1_term = rb.w1_error_bound * h1_norm;
     const Scalar ks2 = robust_gain_ks2(rb, th_err[0], x2, w1_term);
     const Scalar alpha2 = th[0] * x2 - nn1 + alpha1_dot - (a.k2 + ks2) * z2;
 
@@ -89,7 +90,7 @@ class ArcEsoNn {
     const Scalar bound2 = uncertainty_bound2(rb, th_err[0], x2, w1_term);
     const Scalar err_dot = (th[0] - est_.box().min[0] >= est_.box().max[0] - th[0]) ? theta1_dot : -theta1_dot;
     const Scalar bound2_dot = err_dot * std::abs(x2) + th_err[0] * (x2 >= 0 ? x2_dot : -x2_dot) +
-                              (nn && h1_norm > 0 ? rb.w1_error_bound * h1.dot(h1_dot) / h1_norm : 0);
+                              (h1_norm > 0 ? rb.w1_error_bound * h1.dot(h1_dot) / h1_norm : 0);
     const Scalar ks2_dot = bound2 * bound2_dot / (2 * rb.sigma1_m2_s3);
     const Scalar alpha2_dot = theta1_dot * x2 + th[0] * x2_dot - nn1_dot + alpha1_ddot - (a.k2 + ks2) * z2_dot -
                               ks2_dot * z2;
@@ -100,7 +101,7 @@ class ArcEsoNn {
     const Scalar nn2 = nn ? est_.network2().output(h2) : 0;
     const PressureLoopOutput pl =
         pressure_loop_control(hy, x2, alpha2_dot, z3, nn2 + eso_.disturbance(), th, th_err, est_.box().min[3], a.k3,
-                              rb, nn ? rb.w2_error_bound * h2.norm() : 0);
+                              rb, nn ? network_error_term(rb.w2_error_bound, h2) : 0);
 
     diag_.e = z1;
     diag_.disturbance = eso_.disturbance();

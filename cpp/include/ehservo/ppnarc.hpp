@@ -80,7 +80,7 @@ class Ppnarc {
     const ParameterVector& th = est_.theta();
     const ParameterVector th_err = est_.box().max_error(th);
     const Scalar nn1 = nn ? est_.network1().output(h1) : 0;  // Ŵ1ᵀh(X1), (19)
-    const Scalar ks2 = robust_gain_ks2(a.robust, th_err[0], x2, nn ? a.robust.w1_error_bound * h1.norm() : 0);
+    const Scalar ks2 = robust_gain_ks2(a.robust, th_err[0], x2, nn ? network_error_term(a.robust.w1_error_bound, h1) : 0);
     // eq. (29): α2 = θ̂1·x2 − Ŵ1ᵀh(X1) + α̇1f − k2·z2 − ks2·z2. With (6) and
     // x3 = z3 + y3 + α2 this gives (33):
     //   ż2 = z3 + y3 − k2·z2 + θ̃1·x2 − W̃1ᵀh(X1) + ε + d1 − ks2·z2.
@@ -94,7 +94,7 @@ class Ppnarc {
     const Scalar nn2 = nn ? est_.network2().output(h2) : 0;  // Ŵ2ᵀh(X2)
     const PressureLoopOutput pl =
         pressure_loop_control(hy, x2, alpha2f_dot, z3, nn2, th, th_err, est_.box().min[3], a.k3, a.robust,
-                              nn ? a.robust.w2_error_bound * h2.norm() : 0);  // (38), (43)
+                              nn ? network_error_term(a.robust.w2_error_bound, h2) : 0);  // (38), (43)
 
     diag_.e = e;
     diag_.rho = pf.rho;
