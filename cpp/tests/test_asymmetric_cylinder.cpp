@@ -221,44 +221,33 @@ TEST_CASE("cylinder: RK4 converges at fourth order on a smooth open-loop run") {
 }
 
 TEST_CASE("disturbances: a DisturbanceGrid step gives the sines at t, t + h/2, t + h, the start being the last end") {
+  // Over 3 s at 100 µs (30,000 steps, 1,875 phasor anchors) and at 50 ms,
+  // where a turn is large (ω·h/2 = 0.08).
   Disturbances d = case1_disturbances();
   d.d1_m_s2.phase_rad = 0.3;
-  const double h = 1e-4;
-  DisturbanceGrid grid(d, h);
-  DisturbanceValues last_end;
-  for (long k = 0; k < 30000; k += 7) {  // 3 s; the grid is told each t in turn
-    for (long j = 0; j < 7; ++j) {
-      const double tj = (k + j) * h;
-      const StepDisturbances s = grid.step(tj);
-      if (k + j > 0) {
-        CHECK(s.start.d1 == last_end.d1);  // reused, not re-evaluated
+  for (const double h : {1e-4, 0.05}) {
+    CAPTURE(h);
+    DisturbanceGrid grid(d, h);
+    DisturbanceValues last_end;
+    double worst = 0;
+    const long steps = std::lround(3.0 / h);
+    for (long k = 0; k < steps; ++k) {
+      const double t = k * h;
+      const StepDisturbances s = grid.step(t);
+      if (k % DisturbanceGrid::kAnchorSteps != 0) {
+        CHECK(s.start.d1 == last_end.d1);  // carried over, not re-evaluated
         CHECK(s.start.d2 == last_end.d2);
       }
       last_end = s.end;
-      // Each instant within rounding of the sines themselves (|d| ≤ 0.4; the
-      // reused start was evaluated at (k − 1)·h + h, an ulp of t off k·h).
-      const StepDisturbances direct = StepDisturbances::at(d, tj, h);
-      const double rounding = 1e-15;
-      CHECK(s.end.d1 == direct.end.d1);
-      CHECK(s.end.d2 == direct.end.d2);
-      CHECK(std::abs(s.mid.d1 - direct.mid.d1) < rounding);
-      CHECK(std::abs(s.mid.d2 - direct.mid.d2) < rounding);
-      CHECK(std::abs(s.start.d1 - direct.start.d1) < rounding);
-      CHECK(std::abs(s.start.d2 - direct.start.d2) < rounding);
+      const StepDisturbances direct = StepDisturbances::at(d, t, h);
+      for (const double diff : {s.start.d1 - direct.start.d1, s.mid.d1 - direct.mid.d1, s.end.d1 - direct.end.d1,
+                                s.start.d2 - direct.start.d2, s.mid.d2 - direct.mid.d2, s.end.d2 - direct.end.d2})
+        worst = std::max(worst, std::abs(diff));
     }
+    CAPTURE(worst);
+    // Within the rounding of the sines' own argument: ω·t + φ ≈ 9.7 at 3 s
+    // carries an ulp of 1.8e-15, times |A| ≤ 0.4, on either side.
+    CHECK(worst < 2e-15);
+    CHECK(worst > 0);      // the phasor is turned, not the sine called
   }
-}
-
-TEST_CASE("disturbances: past omega h/2 = pi/3 the midpoint identity is not used and the sine is evaluated") {
-  Sinusoid fast;
-  fast.amplitude = 2.0;
-  fast.frequency_rad_s = 100.0;
-  CHECK(fast.midpoint_weight(1e-4) == rel(0.5 / std::cos(5e-3), 1e-15));
-  CHECK(fast.midpoint_weight(0.03) == 0);  // ω·h/2 = 1.5 > π/3
-  Disturbances d;
-  d.d1_m_s2 = fast;
-  DisturbanceGrid grid(d, 0.03);
-  grid.step(0.0);
-  const StepDisturbances s = grid.step(0.03);
-  CHECK(s.mid.d1 == fast(0.045));
 }

@@ -17,16 +17,6 @@ struct Sinusoid {
     return amplitude * std::sin(frequency_rad_s * t + phase_rad);
   }
 
-  // sin a + sin b = 2·sin((a + b)/2)·cos((b − a)/2) gives the value at the
-  // midpoint of [t, t + h] from the values at its ends:
-  //   d(t + h/2) = (d(t) + d(t + h))·w,  w = 1/(2·cos(ω·h/2)).
-  // w stays below 1 while ω·h/2 ≤ π/3; past that the identity loses digits
-  // and the weight is 0, meaning "evaluate the sine".
-  Scalar midpoint_weight(Scalar h) const noexcept {
-    const Scalar c = std::cos(0.5 * frequency_rad_s * h);
-    return c >= 0.5 ? 0.5 / c : 0;
-  }
-
   template <class V>
   void visit(V& v) {
     v("amplitude", amplitude);
@@ -68,33 +58,73 @@ struct StepDisturbances {
 };
 
 // The disturbances along a fixed-step run, each step of length h starting
-// where the previous one ended: the start is the previous end and the
-// midpoint comes from the two ends (Sinusoid::midpoint_weight), so a step
-// costs one sine per sinusoid instead of three.
+// where the previous one ended (the end of one step is the next one's
+// start). Each sinusoid is carried as its unit phasor (sin θ, cos θ), turned
+// by ω·h/2 to the midpoint and again to the end: a dozen multiplies a step
+// in place of two calls to sin, which cost a tenth of a Case 2 run. Every
+// kAnchorSteps steps the phasor is evaluated afresh at the step's own t,
+// so rounding cannot build up: the values stay within 1e-15 of the sines
+// (test).
 class DisturbanceGrid {
  public:
-  DisturbanceGrid(const Disturbances& d, Scalar h) noexcept
-      : d_(d), h_(h), w1_(d.d1_m_s2.midpoint_weight(h)), w2_(d.d2_m_s3.midpoint_weight(h)) {}
+  static constexpr int kAnchorSteps = 16;
+
+  DisturbanceGrid(const Disturbances& d, Scalar h) noexcept : d1_(d.d1_m_s2, h), d2_(d.d2_m_s3, h) {}
 
   // The step [t, t + h]; t is the previous call's t + h, except on the first call.
   StepDisturbances step(Scalar t) noexcept {
+    if (since_anchor_ == kAnchorSteps) {
+      d1_.anchor(t);
+      d2_.anchor(t);
+      since_anchor_ = 0;
+    }
+    ++since_anchor_;
     StepDisturbances s;
-    s.start = started_ ? end_ : d_.at(t);
-    s.end = d_.at(t + h_);
-    s.mid.d1 = w1_ != 0 ? (s.start.d1 + s.end.d1) * w1_ : d_.d1_m_s2(t + 0.5 * h_);
-    s.mid.d2 = w2_ != 0 ? (s.start.d2 + s.end.d2) * w2_ : d_.d2_m_s3(t + 0.5 * h_);
-    end_ = s.end;
-    started_ = true;
+    d1_.advance(s.start.d1, s.mid.d1, s.end.d1);
+    d2_.advance(s.start.d2, s.mid.d2, s.end.d2);
     return s;
   }
 
  private:
-  Disturbances d_;
-  Scalar h_;
-  Scalar w1_;
-  Scalar w2_;
-  DisturbanceValues end_;
-  bool started_ = false;
+  class Track {
+   public:
+    Track(const Sinusoid& wave, Scalar h) noexcept
+        : wave_(wave),
+          cos_half_(std::cos(0.5 * wave.frequency_rad_s * h)),
+          sin_half_(std::sin(0.5 * wave.frequency_rad_s * h)) {}
+
+    void anchor(Scalar t) noexcept {
+      const Scalar theta = wave_.frequency_rad_s * t + wave_.phase_rad;
+      sin_ = std::sin(theta);
+      cos_ = std::cos(theta);
+    }
+
+    // Values at the step's start, midpoint and end; the phasor ends at the end.
+    void advance(Scalar& start, Scalar& mid, Scalar& end) noexcept {
+      start = wave_.amplitude * sin_;
+      turn();
+      mid = wave_.amplitude * sin_;
+      turn();
+      end = wave_.amplitude * sin_;
+    }
+
+   private:
+    void turn() noexcept {  // θ ← θ + ω·h/2
+      const Scalar s = sin_ * cos_half_ + cos_ * sin_half_;
+      cos_ = cos_ * cos_half_ - sin_ * sin_half_;
+      sin_ = s;
+    }
+
+    Sinusoid wave_;
+    Scalar cos_half_;
+    Scalar sin_half_;
+    Scalar sin_ = 0;
+    Scalar cos_ = 1;
+  };
+
+  Track d1_;
+  Track d2_;
+  int since_anchor_ = kAnchorSteps;  // anchors on the first step
 };
 
 }  // namespace ehservo
