@@ -118,6 +118,24 @@ void bind_sim(py::module_& m) {
       },
       py::arg("config"), py::arg("t_s"), "[x1d_m, v_m_s, a_m_s2, jerk_m_s3] of the scenario's trajectory at t_s.");
 
+  m.def(
+      "reference_samples",
+      [](const py::object& config) {
+        const CaseConfig& c = config_of(config);
+        const Scalar h = c.simulation.controller_period_s;
+        const Eigen::Index n = c.simulation.samples();
+        Eigen::Matrix<Scalar, Eigen::Dynamic, 4, Eigen::RowMajor> out(n, 4);
+        ReferenceGrid grid(c.trajectory, h);
+        for (Eigen::Index k = 0; k < n; ++k) {
+          const Reference r = grid.at(static_cast<Scalar>(k) * h);
+          out.row(k) << r.x, r.v, r.a, r.j;
+        }
+        return out;
+      },
+      py::arg("config"),
+      "samples × [x1d_m, v_m_s, a_m_s2, jerk_m_s3]: the reference simulate() feeds the controllers, sample by sample "
+      "(along the run's grid; reference_at evaluates afresh and agrees to the rounding of ωt).");
+
   m.attr("TRACE_CHANNELS") = [] {
     py::list names;
     for (const char* n : kTraceChannelNames) names.append(n);

@@ -181,10 +181,15 @@ def test_stand_alone_controller_matches_the_simulator():
     config, result = run(2, "C1")
     trace = result.trace
     controller = ehservo.make_controller(config, "C1")
+    references = ehservo.reference_samples(config)
+    assert references.shape == (trace.shape[0], 4)
+    np.testing.assert_array_equal(references[:, 0], trace[:, C["x1d_m"]])
     for k in range(2000):
         row = trace[k]
         t = row[C["t_s"]]
-        reference = ehservo.reference_at(config, t)
+        reference = references[k]
+        # The grid agrees with a fresh evaluation to the rounding of ωt.
+        assert np.allclose(reference, ehservo.reference_at(config, t), rtol=0, atol=1e-14)
         measurement = [row[C["x1_measured_m"]], row[C["x2_m_s"]], row[C["p1_pa"]], row[C["p2_pa"]]]
         u = controller.update(t_s=t, reference=reference, measurement=measurement)
         assert u == row[C["u"]]

@@ -221,7 +221,7 @@ TEST_CASE("cylinder: RK4 converges at fourth order on a smooth open-loop run") {
 }
 
 TEST_CASE("disturbances: a DisturbanceGrid step gives the sines at t, t + h/2, t + h, the start being the last end") {
-  // Over 3 s at 100 µs (30,000 steps, 1,875 phasor anchors) and at 50 ms,
+  // Over 3 s at 100 µs (30,000 steps, an anchor every 16) and at 50 ms,
   // where a turn is large (ω·h/2 = 0.08).
   Disturbances d = case1_disturbances();
   d.d1_m_s2.phase_rad = 0.3;
@@ -234,7 +234,7 @@ TEST_CASE("disturbances: a DisturbanceGrid step gives the sines at t, t + h/2, t
     for (long k = 0; k < steps; ++k) {
       const double t = k * h;
       const StepDisturbances s = grid.step(t);
-      if (k % DisturbanceGrid::kAnchorSteps != 0) {
+      if (k % (TurningPhasor::kAnchorTurns / 2) != 0) {
         CHECK(s.start.d1 == last_end.d1);  // carried over, not re-evaluated
         CHECK(s.start.d2 == last_end.d2);
       }

@@ -78,3 +78,31 @@ TEST_CASE("reference, ramped sine (Cases 2, 3): values and derivatives") {
   const auto q = trajectory(TrajectoryKind::kRampedSine, 0.02, kPi, 1.0, 0.1);
   CHECK(evaluate(q, 0).x == ehservo_test::rel(0.1, 1e-15));
 }
+
+TEST_CASE("reference: ReferenceGrid along t_k = k h is evaluate() to the rounding of the argument omega t") {
+  for (const TrajectoryParams& p :
+       {trajectory(TrajectoryKind::kRampedSine, 0.02, kPi, 1.0, 0.0), trajectory(TrajectoryKind::kCosine, 0.01, kPi, 1.0, 0.02),
+        trajectory(TrajectoryKind::kRampedSine, 0.01, 10.0, 0.1, 0.05)}) {
+    for (const double h : {1e-4, 1e-3}) {
+      CAPTURE(h);
+      const double A = p.amplitude_m, rate = std::max(p.frequency_rad_s, 1 / p.ramp_time_constant_s);
+      ehservo::ReferenceGrid grid(p, h);
+      double worst = 0;  // relative to A·rateⁿ of the n-th derivative
+      const long samples = std::lround(10.0 / h);
+      for (long k = 0; k < samples; ++k) {
+        const double t = static_cast<double>(k) * h;
+        const Reference g = grid.at(t), e = evaluate(p, t);
+        worst = std::max({worst, std::abs(g.x - e.x) / A, std::abs(g.v - e.v) / (A * rate),
+                          std::abs(g.a - e.a) / (A * rate * rate), std::abs(g.j - e.j) / (A * rate * rate * rate)});
+      }
+      CAPTURE(worst);
+      // evaluate() rounds ω·t to an ulp of itself (1.4e-14 rad at 100 rad),
+      // and x⃛ sums four such terms: the two agree to that.
+      const double theta_end = p.frequency_rad_s * 10.0;
+      const double argument_ulp = std::nextafter(theta_end, 2 * theta_end) - theta_end;
+      CAPTURE(argument_ulp);
+      CHECK(worst < 4 * argument_ulp + 1e-15);
+      CHECK(worst > 0);  // the grid turns a phasor; it does not call evaluate()
+    }
+  }
+}

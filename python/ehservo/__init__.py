@@ -15,6 +15,7 @@ from ehservo._core import (
     SimulationResult,
     make_controller,
     reference_at,
+    reference_samples,
 )
 from ehservo.scenarios import case_path, load_case, load_case_text, simulate
 
@@ -32,5 +33,6 @@ __all__ = [
     "load_case_text",
     "make_controller",
     "reference_at",
+    "reference_samples",
     "simulate",
 ]

@@ -4,6 +4,7 @@
 
 #include <cmath>
 
+#include "ehservo/turning_phasor.hpp"
 #include "ehservo/types.hpp"
 
 namespace ehservo {
@@ -59,72 +60,45 @@ struct StepDisturbances {
 
 // The disturbances along a fixed-step run, each step of length h starting
 // where the previous one ended (the end of one step is the next one's
-// start). Each sinusoid is carried as its unit phasor (sin θ, cos θ), turned
-// by ω·h/2 to the midpoint and again to the end: a dozen multiplies a step
-// in place of two calls to sin, which cost a tenth of a Case 2 run. Every
-// kAnchorSteps steps the phasor is evaluated afresh at the step's own t,
-// so rounding cannot build up: the values stay within 1e-15 of the sines
-// (test).
+// start). Each sinusoid's phase is a TurningPhasor turned by ω·h/2 to the
+// midpoint and again to the end: two calls to sin a step, a tenth of a Case
+// 2 run, become a dozen multiplies. The phasor is anchored at a step's
+// start, so every step begins within an anchor period of an exact sine.
 class DisturbanceGrid {
  public:
-  static constexpr int kAnchorSteps = 16;
-
   DisturbanceGrid(const Disturbances& d, Scalar h) noexcept : d1_(d.d1_m_s2, h), d2_(d.d2_m_s3, h) {}
 
   // The step [t, t + h]; t is the previous call's t + h, except on the first call.
   StepDisturbances step(Scalar t) noexcept {
-    if (since_anchor_ == kAnchorSteps) {
-      d1_.anchor(t);
-      d2_.anchor(t);
-      since_anchor_ = 0;
-    }
-    ++since_anchor_;
     StepDisturbances s;
-    d1_.advance(s.start.d1, s.mid.d1, s.end.d1);
-    d2_.advance(s.start.d2, s.mid.d2, s.end.d2);
+    d1_.advance(t, s.start.d1, s.mid.d1, s.end.d1);
+    d2_.advance(t, s.start.d2, s.mid.d2, s.end.d2);
     return s;
   }
 
  private:
   class Track {
    public:
-    Track(const Sinusoid& wave, Scalar h) noexcept
-        : wave_(wave),
-          cos_half_(std::cos(0.5 * wave.frequency_rad_s * h)),
-          sin_half_(std::sin(0.5 * wave.frequency_rad_s * h)) {}
+    Track(const Sinusoid& wave, Scalar h) noexcept : wave_(wave), phase_(0.5 * wave.frequency_rad_s * h) {}
 
-    void anchor(Scalar t) noexcept {
-      const Scalar theta = wave_.frequency_rad_s * t + wave_.phase_rad;
-      sin_ = std::sin(theta);
-      cos_ = std::cos(theta);
-    }
-
-    // Values at the step's start, midpoint and end; the phasor ends at the end.
-    void advance(Scalar& start, Scalar& mid, Scalar& end) noexcept {
-      start = wave_.amplitude * sin_;
-      turn();
-      mid = wave_.amplitude * sin_;
-      turn();
-      end = wave_.amplitude * sin_;
+    // Values at the step's start t, its midpoint and its end; the phasor
+    // ends at the end.
+    void advance(Scalar t, Scalar& start, Scalar& mid, Scalar& end) noexcept {
+      if (phase_.anchor_due()) phase_.anchor(wave_.frequency_rad_s * t + wave_.phase_rad);
+      start = wave_.amplitude * phase_.sin();
+      phase_.turn();
+      mid = wave_.amplitude * phase_.sin();
+      phase_.turn();
+      end = wave_.amplitude * phase_.sin();
     }
 
    private:
-    void turn() noexcept {  // θ ← θ + ω·h/2
-      const Scalar s = sin_ * cos_half_ + cos_ * sin_half_;
-      cos_ = cos_ * cos_half_ - sin_ * sin_half_;
-      sin_ = s;
-    }
-
     Sinusoid wave_;
-    Scalar cos_half_;
-    Scalar sin_half_;
-    Scalar sin_ = 0;
-    Scalar cos_ = 1;
+    TurningPhasor phase_;
   };
 
   Track d1_;
   Track d2_;
-  int since_anchor_ = kAnchorSteps;  // anchors on the first step
 };
 
 }  // namespace ehservo

@@ -22,4 +22,5 @@
 #include "ehservo/reference_trajectory.hpp"
 #include "ehservo/simulator.hpp"
 #include "ehservo/slnn.hpp"
+#include "ehservo/turning_phasor.hpp"
 #include "ehservo/types.hpp"

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdint>
 
+#include "ehservo/turning_phasor.hpp"
 #include "ehservo/types.hpp"
 
 namespace ehservo {
@@ -38,10 +39,12 @@ struct TrajectoryParams {
   }
 };
 
-// Evaluates x1d and its first three derivatives. Allocates nothing, never throws.
-inline Reference evaluate(const TrajectoryParams& p, Scalar t) noexcept {
+namespace detail {
+
+// x1d and its derivatives from s = sin ωt, c = cos ωt and the ramp's
+// E = e^(−t/τ) (unused by kCosine).
+inline Reference combine(const TrajectoryParams& p, Scalar s, Scalar c, Scalar E) noexcept {
   const Scalar A = p.amplitude_m, w = p.frequency_rad_s;
-  const Scalar s = std::sin(w * t), c = std::cos(w * t);
   Reference r;
   if (p.kind == TrajectoryKind::kCosine) {
     r.x = A * c;
@@ -51,7 +54,6 @@ inline Reference evaluate(const TrajectoryParams& p, Scalar t) noexcept {
   } else {
     // Product rule on sin(ωt)·g(t) with g = 1 − E, E = e^(−t/τ).
     const Scalar tau = p.ramp_time_constant_s;
-    const Scalar E = std::exp(-t / tau);
     const Scalar g = 1 - E, g1 = E / tau, g2 = -E / (tau * tau), g3 = E / (tau * tau * tau);
     r.x = A * s * g;
     r.v = A * (w * c * g + s * g1);
@@ -61,5 +63,43 @@ inline Reference evaluate(const TrajectoryParams& p, Scalar t) noexcept {
   r.x += p.offset_m;
   return r;
 }
+
+}  // namespace detail
+
+// Evaluates x1d and its first three derivatives. Allocates nothing, never throws.
+inline Reference evaluate(const TrajectoryParams& p, Scalar t) noexcept {
+  const Scalar w = p.frequency_rad_s;
+  return detail::combine(p, std::sin(w * t), std::cos(w * t),
+                         p.kind == TrajectoryKind::kCosine ? 0 : std::exp(-t / p.ramp_time_constant_s));
+}
+
+// evaluate() along the samples t_k = k·h of a run: sin ωt and cos ωt from a
+// TurningPhasor, e^(−t/τ) by one multiply per sample, both anchored afresh
+// every TurningPhasor::kAnchorTurns samples. A Case 2 run spent a seventh
+// of its time in the sin, cos and exp of evaluate(); the values stay within
+// 1e-15 relative of it (test).
+class ReferenceGrid {
+ public:
+  ReferenceGrid(const TrajectoryParams& p, Scalar h) noexcept
+      : p_(p), phase_(p.frequency_rad_s * h), decay_step_(std::exp(-h / p.ramp_time_constant_s)) {}
+
+  // The reference at t; t is the previous call's t + h, except on the first call.
+  Reference at(Scalar t) noexcept {
+    if (phase_.anchor_due()) {
+      phase_.anchor(p_.frequency_rad_s * t);
+      decay_ = std::exp(-t / p_.ramp_time_constant_s);
+    }
+    const Reference r = detail::combine(p_, phase_.sin(), phase_.cos(), decay_);
+    phase_.turn();
+    decay_ *= decay_step_;
+    return r;
+  }
+
+ private:
+  TrajectoryParams p_;
+  TurningPhasor phase_;
+  Scalar decay_step_;  // e^(−h/τ)
+  Scalar decay_ = 1;   // e^(−t/τ) at the next sample
+};
 
 }  // namespace ehservo

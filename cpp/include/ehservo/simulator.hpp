@@ -4,9 +4,10 @@
 // never by accumulation) the sensor is read, the controller computes u_k, a
 // trace row is written, and the plant is integrated over [t_k, t_k + h] by
 // `plant_substeps` classic RK4 steps with u_{k−d} held (zero-order hold; d =
-// input_delay_periods, u = 0 before the first command arrives; the
-// disturbances along the steps from a DisturbanceGrid). The
-// controller advances its own states inside update() (each controller
+// input_delay_periods, u = 0 before the first command arrives). The
+// reference and the disturbances along the run come from a ReferenceGrid and
+// a DisturbanceGrid, within 1e-15 of evaluating them afresh at every
+// instant. The controller advances its own states inside update() (each controller
 // documents how). Nothing depends on wall time or on threads, so the same
 // inputs give bit-identical traces.
 #pragma once
@@ -191,12 +192,13 @@ void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const 
   const Scalar h = sim.controller_period_s;
   const Eigen::Index n = trace.data.rows();
   SampledPlant loop(plant, initial, sim);
+  ReferenceGrid reference(trajectory, h);
   controller.reset();
   trace.rows_written = 0;
   trace.diverged = false;
   for (Eigen::Index k = 0; k < n; ++k) {
     const Scalar t = static_cast<Scalar>(k) * h;
-    const Reference r = evaluate(trajectory, t);
+    const Reference r = reference.at(t);
     const PlantState s = loop.state();
     const Measurement y = loop.measure(t);
     const Scalar u = controller.update(t, r, y);
