@@ -12,7 +12,8 @@ over repeated runs on this machine in this run:
   (bench/baselines.py: NumPy controller with SciPy solve_ivp, and a NumPy RK4
   loop), checked to give the same error trace, and the speed-ups;
 * the real-time loop: ehservo-rt --sim at 1 kHz and 5 kHz, with cyclictest at
-  the same period and priority right before and after as the floor;
+  the same period and priority right before and after every window as the
+  floor (LOOP_ROUNDS windows each, interleaved; percentiles over all of them);
 * peak memory of a Case 2 run and of ehservo-rt; heap allocations in the loop.
 
 Writes bench/results.json and bench/results.md. --quick runs everything once,
@@ -136,60 +137,120 @@ def case2_runs(repetitions: int, quick: bool) -> dict:
 
 _RT = re.compile(r"p50 ([\d.]+) us, p99 ([\d.]+) us, p99\.9 ([\d.]+) us, max ([\d.]+) us; overruns (\d+)")
 
+# The loop's windows: cyclictest, then LOOP_ROUNDS times (ehservo-rt,
+# cyclictest), each of duration / LOOP_ROUNDS, so every ehservo-rt window has
+# cyclictest right before and right after it and the load of a shared VM,
+# which swings over minutes, falls on both alike.
+LOOP_ROUNDS = 3
 
-def ehservo_rt_latency(period_s: float, duration_s: float) -> dict:
-    out = run([BUILD / "ehservo-rt", "--config", RIG, "--sim", "--period", period_s, "--duration", duration_s]).stdout
+
+class Latencies:
+    """Wake-up latencies, µs, as a histogram of 1 µs bins (cyclictest's own form)."""
+
+    def __init__(self) -> None:
+        self.bins: dict[int, int] = {}
+        self.overflows = 0  # beyond the histogram: counted, and in max
+        self.maximum = 0.0
+        self.late = 0  # wake-ups later than one period
+
+    def add(self, us: int, count: int = 1) -> None:
+        self.bins[us] = self.bins.get(us, 0) + count
+
+    def merge(self, other: "Latencies") -> None:
+        for us, c in other.bins.items():
+            self.add(us, c)
+        self.overflows += other.overflows
+        self.maximum = max(self.maximum, other.maximum)
+        self.late += other.late
+
+    @property
+    def count(self) -> int:
+        return sum(self.bins.values()) + self.overflows
+
+    def quantile(self, q: float) -> float:
+        seen, need = 0, q * self.count
+        for us in sorted(self.bins):
+            seen += self.bins[us]
+            if seen >= need:
+                return float(us)
+        return self.maximum
+
+    def summary(self) -> dict:
+        return {"p50_us": self.quantile(0.5), "p99_us": self.quantile(0.99), "p999_us": self.quantile(0.999),
+                "max_us": self.maximum, "samples": self.count, "over_period": self.late}
+
+
+def ehservo_rt_latency(period_s: float, duration_s: float) -> tuple[dict, Latencies]:
+    """One ehservo-rt --sim window: its own summary line and every wake-up's latency from its log."""
+    log_file = BUILD / f"ehservo-rt.{int(round(period_s * 1e6))}.csv"
+    out = run([BUILD / "ehservo-rt", "--config", RIG, "--sim", "--period", period_s, "--duration", duration_s,
+               "--log", log_file]).stdout
     m = _RT.search(out)
     if not m:
         raise RuntimeError(f"no latency line in ehservo-rt's output:\n{out}")
     p50, p99, p999, mx, overruns = m.groups()
-    return {"p50_us": float(p50), "p99_us": float(p99), "p999_us": float(p999), "max_us": float(mx),
-            "overruns": int(overruns)}
+    lat = Latencies()
+    with log_file.open() as f:
+        column = next(f).rstrip("\n").split(",").index("latency_us")
+        for line in f:
+            us = float(line.split(",")[column])
+            lat.add(int(us))
+            lat.maximum = max(lat.maximum, us)
+    log_file.unlink()
+    lat.late = int(overruns)
+    own = {"p50_us": float(p50), "p99_us": float(p99), "p999_us": float(p999), "max_us": float(mx),
+           "overruns": int(overruns)}
+    return own, lat
 
 
-def cyclictest(period_s: float, duration_s: float) -> dict:
+def cyclictest(period_s: float, duration_s: float) -> Latencies:
     interval_us = int(round(period_s * 1e6))
     hist = BUILD / f"cyclictest.{interval_us}.hist"
     run(["cyclictest", "-m", "-p", "80", "-i", interval_us, "-D", f"{max(1, int(duration_s))}", "-q", "-h", "20000",
          f"--histfile={hist}"])
-    counts, overflows, maximum = [], 0, 0.0
+    lat = Latencies()
     for line in hist.read_text().splitlines():
         if line.startswith("# Histogram Overflows:"):
-            overflows = int(line.split(":")[1])
+            lat.overflows = int(line.split(":")[1])
         elif line.startswith("# Max Latencies:"):
-            maximum = float(line.split(":")[1])
+            lat.maximum = float(line.split(":")[1])
         elif line and not line.startswith("#"):
             us, c = line.split()[:2]
-            counts.append((int(us), int(c)))
-    total = sum(c for _, c in counts) + overflows
-
-    def quantile(q):
-        seen = 0
-        for us, c in counts:
-            seen += c
-            if seen >= q * total:
-                return float(us)
-        return maximum
-
-    late = sum(c for us, c in counts if us > interval_us) + overflows
-    return {"p50_us": quantile(0.5), "p99_us": quantile(0.99), "p999_us": quantile(0.999), "max_us": maximum,
-            "over_period": late}
+            lat.add(int(us), int(c))
+    # Like ehservo-rt's overruns: a stall shows as one late wake-up (cyclictest,
+    # too, skips the periods it slept through).
+    lat.late = sum(c for us, c in lat.bins.items() if us > interval_us) + lat.overflows
+    hist.unlink()
+    return lat
 
 
-def loop_latency(duration_s: float) -> dict:
+def loop_latency(duration_s: float, rounds: int = LOOP_ROUNDS) -> dict:
     if shutil.which("cyclictest") is None:
         raise RuntimeError("cyclictest is not installed (apt-get install rt-tests)")
     out = {}
+    window = max(1.0, duration_s / rounds)
     for period in (1e-3, 2e-4):
         key = str(int(round(period * 1e6)))
-        log(f"loop latency at {key} us: cyclictest, ehservo-rt --sim, cyclictest ({duration_s:g} s each)")
-        before = cyclictest(period, duration_s)
-        rt = ehservo_rt_latency(period, duration_s)
-        after = cyclictest(period, duration_s)
-        worst = before if before["p999_us"] >= after["p999_us"] else after
-        out[key] = {**rt, "cyclictest_p999_us": worst["p999_us"], "cyclictest_max_us": max(before["max_us"], after["max_us"]),
-                    "cyclictest_over_period": max(before["over_period"], after["over_period"]),
-                    "cyclictest_before": before, "cyclictest_after": after}
+        log(f"loop latency at {key} us: cyclictest and ehservo-rt --sim in turn, {rounds} x {window:g} s "
+            f"of ehservo-rt between {rounds + 1} x {window:g} s of cyclictest")
+        floor, loop = Latencies(), Latencies()
+        windows = [{"cyclictest": (first := cyclictest(period, window)).summary()}]
+        floor.merge(first)
+        for _ in range(rounds):
+            own, lat = ehservo_rt_latency(period, window)
+            after = cyclictest(period, window)
+            loop.merge(lat)
+            floor.merge(after)
+            windows.append({"ehservo_rt": own, "cyclictest": after.summary()})
+        rt, ct = loop.summary(), floor.summary()
+        # cyclictest ran one window more: its late wake-ups per the same time as ehservo-rt's.
+        per_same_time = ct["over_period"] * rt["samples"] / max(ct["samples"], 1)
+        out[key] = {"p50_us": rt["p50_us"], "p99_us": rt["p99_us"], "p999_us": rt["p999_us"], "max_us": rt["max_us"],
+                    "overruns": rt["over_period"], "samples": rt["samples"],
+                    "cyclictest_p50_us": ct["p50_us"], "cyclictest_p99_us": ct["p99_us"],
+                    "cyclictest_p999_us": ct["p999_us"], "cyclictest_max_us": ct["max_us"],
+                    "cyclictest_over_period": round(per_same_time, 1), "cyclictest_samples": ct["samples"],
+                    "windows": windows}
     return out
 
 
@@ -245,12 +306,15 @@ def markdown(r: dict) -> str:
               f"{f(c['scipy_span_s']['median'], ' s')} ({f(c['speedup_vs_scipy'])}× slower; within "
               f"{f(c['scipy_max_abs_error_difference_m'], ' m')})", "",
               "## Real-time loop (ehservo-rt --sim) against cyclictest", "",
-              "| period | p50 | p99 | p99.9 | max | overruns | cyclictest p99.9 | cyclictest max | cyclictest late |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              f"Wake-up latency in µs; {r['loop_rounds']} windows of ehservo-rt, each with cyclictest (same period, "
+              "SCHED_FIFO 80, mlockall) right before and after; percentiles over all windows; cyclictest's late "
+              "wake-ups scaled to ehservo-rt's time.", "",
+              "| period | | p50 | p99 | p99.9 | max | later than a period |", "|---|---|---|---|---|---|---|"]
     for period, v in r["loop"].items():
-        lines.append(f"| {period} µs | {f(v['p50_us'])} | {f(v['p99_us'])} | {f(v['p999_us'])} | {f(v['max_us'])} | "
-                     f"{v['overruns']} | {f(v['cyclictest_p999_us'])} | {f(v['cyclictest_max_us'])} | "
-                     f"{v['cyclictest_over_period']} |")
+        lines.append(f"| {period} µs | ehservo-rt | {f(v['p50_us'])} | {f(v['p99_us'])} | {f(v['p999_us'])} | "
+                     f"{f(v['max_us'])} | {v['overruns']} |")
+        lines.append(f"| | cyclictest | {f(v['cyclictest_p50_us'])} | {f(v['cyclictest_p99_us'])} | "
+                     f"{f(v['cyclictest_p999_us'])} | {f(v['cyclictest_max_us'])} | {v['cyclictest_over_period']:g} |")
     m = r["memory"]
     lines += ["", "## Memory", "", f"- peak RSS: Case 2 run {m['case2_run_max_rss_kib']} KiB, ehservo-rt "
               f"{m['ehservo_rt_max_rss_kib']} KiB; heap allocations in ehservo-rt's loop: "
@@ -276,7 +340,8 @@ def main(argv=None) -> int:
     r["case2_realtime_factor"] = r["case2"]["case2_realtime_factor"]
     r["speedup_vs_scipy"] = r["case2"]["speedup_vs_scipy"]
     r["speedup_vs_numpy_rk4"] = r["case2"]["speedup_vs_numpy_rk4"]
-    r["loop"] = loop_latency(1.0 if args.quick else 30.0)
+    r["loop_rounds"] = 1 if args.quick else LOOP_ROUNDS
+    r["loop"] = loop_latency(1.0 if args.quick else 30.0, r["loop_rounds"])  # ehservo-rt's total per period
     r["memory"] = peak_memory_and_allocations(args.quick)
     loop1k = r["loop"]["1000"]
     r["goals"] = {

@@ -56,6 +56,7 @@ Recording<C> record(const CaseConfig& c, const std::string& label, std::vector<P
   const AsymmetricCylinder plant = make_plant(c);
   const Scalar h = c.simulation.controller_period_s;
   SampledPlant loop(plant, c.initial_state.plant_state(), c.simulation);
+  ReferenceGrid reference(c.trajectory, h);  // as simulate() does
   ctrl.reset();
   const long k0 = std::lround(kRecordFrom_s / h);
   const long k_end = k0 + static_cast<long>(kRecordedSamples);
@@ -64,7 +65,7 @@ Recording<C> record(const CaseConfig& c, const std::string& label, std::vector<P
   if (plant_out) plant_out->clear(), plant_out->reserve(kRecordedSamples);
   for (long k = 0; k < k_end; ++k) {
     const Scalar t = static_cast<Scalar>(k) * h;
-    const Reference r = evaluate(c.trajectory, t);
+    const Reference r = reference.at(t);
     const PlantState s = loop.state();
     const Measurement y = loop.measure(t);
     if (k == k0) rec.start.emplace(ctrl);
