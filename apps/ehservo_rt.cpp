@@ -7,8 +7,9 @@
 // producer, the valve RPDO from the sensor TPDOs). With --sim: the plant
 // in-process instead of the bus (software in the loop), the same controller.
 // Each period: read → update → write, then clock_nanosleep to the next
-// absolute deadline. Setup (parsing, socket, buffers, mlockall, SCHED_FIFO)
-// happens before the loop; the loop allocates nothing. Telemetry goes to a
+// absolute deadline. Setup (parsing, socket, buffers, mlockall, SCHED_FIFO,
+// the 0 µs CPU latency request) happens before the loop; the loop allocates
+// nothing. Telemetry goes to a
 // preallocated buffer and is written as CSV after the loop. SIGINT/SIGTERM
 // end the loop; the safe-state frames are sent before exit.
 #include <csignal>
@@ -197,6 +198,9 @@ int main(int argc, char** argv) {
 
   const std::string mem = lock_memory();
   const std::string fifo = use_fifo_scheduler(opt.priority);
+  CpuLatencyRequest cpu_latency;
+  const std::string idle = cpu_latency.hold_zero();
+  if (!idle.empty()) std::fprintf(stderr, "ehservo-rt: warning (running without it): %s\n", idle.c_str());
   for (const std::string* why : {&mem, &fifo}) {
     if (why->empty()) continue;
     std::fprintf(stderr, "ehservo-rt: %s: %s\n", opt.require_rt ? "error" : "warning (running without it)",

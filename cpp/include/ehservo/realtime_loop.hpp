@@ -2,12 +2,15 @@
 // read → update → write, then sleep to an absolute deadline with
 // clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME). Wake-up latency goes into
 // a fixed histogram and overruns are counted, never hidden. Setup (memory
-// locking, SCHED_FIFO) returns what failed instead of throwing.
+// locking, SCHED_FIFO, the CPU latency request) returns what failed instead
+// of throwing.
 #pragma once
 
+#include <fcntl.h>
 #include <sched.h>
 #include <sys/mman.h>
 #include <time.h>
+#include <unistd.h>
 
 #include <array>
 #include <cerrno>
@@ -109,5 +112,36 @@ inline std::string use_fifo_scheduler(int priority) {
     return "sched_setscheduler(SCHED_FIFO, " + std::to_string(priority) + "): " + std::strerror(errno);
   return {};
 }
+
+// A PM QoS request for 0 µs CPU wake-up latency (/dev/cpu_dma_latency, as
+// cyclictest makes): while it is held the idle governor keeps the cores out
+// of the deep C-states whose exit alone costs tens of µs per wake-up.
+// The request lasts as long as the file stays open, so this owns it.
+class CpuLatencyRequest {
+ public:
+  CpuLatencyRequest() = default;
+  CpuLatencyRequest(const CpuLatencyRequest&) = delete;
+  CpuLatencyRequest& operator=(const CpuLatencyRequest&) = delete;
+  ~CpuLatencyRequest() {
+    if (fd_ >= 0) close(fd_);
+  }
+
+  // "" on success, else why not.
+  std::string hold_zero() {
+    fd_ = open("/dev/cpu_dma_latency", O_WRONLY | O_CLOEXEC);
+    if (fd_ < 0) return std::string("/dev/cpu_dma_latency: ") + std::strerror(errno);
+    const std::int32_t zero = 0;
+    if (write(fd_, &zero, sizeof zero) != static_cast<ssize_t>(sizeof zero)) {
+      const std::string why = std::string("/dev/cpu_dma_latency: write: ") + std::strerror(errno);
+      close(fd_);
+      fd_ = -1;
+      return why;
+    }
+    return {};
+  }
+
+ private:
+  int fd_ = -1;
+};
 
 }  // namespace ehservo
