@@ -2,14 +2,15 @@
 comparison is of equal work: the same error trace to a stated tolerance.
 
 Measured (x86-64, glibc, SciPy 1.17, 1 s of Case 2, 10,000 samples, max|e| ≈ 1.8e-5 m):
-* NumPy fixed-step RK4: bit-identical to ehservo (max |Δe| = 0). The same IEEE
-  operations in the same order, and Python's math and the C++ library call the
-  same libm. Asserted to 1e-15 m so that another build of ehservo (another
-  compiler's FMA contraction or vector width reordering a sum) is not a failure;
-  one reordered dot product alone gave ~5e-18 m.
+* NumPy fixed-step RK4: max |Δe| = 1.6e-17 m. The same IEEE operations in the
+  same order and the same libm, except that the baseline calls sin, cos and
+  exp at every instant where ehservo turns a phasor along the run's grid
+  (within the rounding of ωt). Asserted to 1e-15 m, which another build of
+  ehservo (another compiler's FMA contraction or vector width reordering a
+  sum) also meets; one reordered dot product alone gave ~5e-18 m.
 * SciPy solve_ivp (RK45, rtol 1e-10, per-state atol) per controller period:
-  max |Δe| = 7.5e-15 m against ehservo's RK4 with 2 substeps. Asserted to
-  1e-12 m (about 5e-8 of max |e|): adaptive steps differ from the fixed RK4
+  max |Δe| = 1.2e-13 m against ehservo's RK4 at one step per period. Asserted
+  to 1e-12 m (about 5e-8 of max |e|): adaptive steps differ from the fixed RK4
   steps by the truncation error of either integrator.
 No timing is asserted.
 """

@@ -5,11 +5,15 @@ controller, how far the period can grow before the run diverges or the
 command leaves the valve's range. A run is *clean* when it does not diverge
 and max |u| stays within the valve's ±saturation_v over the whole run.
 
-Search: the period grows geometrically from the scenario's own period until a
-run is not clean, then bisects on a log scale between the last clean and the
-first unclean period. The plant keeps its integration step at or below the
-scenario's (plant_substeps grows with the period), so only the controller's
-sampling changes.
+Search: the period doubles from the scenario's own period until a run is not
+clean; the last octave is then walked upward in steps of `resolution` (2 %)
+to the first period that is not clean. Bisection would not do: near the edge
+clean and unclean periods alternate (Case 2's C1 at 0.8 ms survives or
+diverges with the period's last bit; 0.805-0.86 ms are clean, 0.88 ms is
+not), so a bisection lands on whichever edge it meets. The result is the
+largest period below which every period tried was clean. The plant keeps its integration step at or below the scenario's
+(plant_substeps grows with the period), so only the controller's sampling
+changes.
 """
 
 from __future__ import annotations
@@ -58,11 +62,12 @@ def period_margin(
     controller: str,
     *,
     max_period_s: float = 0.02,
-    growth: float = 2.0,
-    bisections: int = 6,
+    resolution: float = 1.02,
     overrides: dict | None = None,
 ) -> MarginResult:
     """Largest clean controller period of one controller of a scenario (case number or path)."""
+    if not resolution > 1:
+        raise ValueError(f"resolution must be > 1, got {resolution}")
     overrides = dict(overrides or {})
     base = load_case(source, overrides)
     d = base.to_dict()
@@ -77,22 +82,19 @@ def period_margin(
     ok, reason = clean(base_period)
     if not ok:
         return MarginResult(controller, label, None, base_period, reason)
-    good, bad, bad_reason = base_period, None, ""
-    period = base_period
-    while period < max_period_s:
-        period = min(period * growth, max_period_s)
+    good = base_period
+    while good < max_period_s:  # octaves
+        period = min(good * 2, max_period_s)
         ok, reason = clean(period)
         if not ok:
-            bad, bad_reason = period, reason
             break
         good = period
-    if bad is None:
+    else:
         return MarginResult(controller, label, good, None, "")
-    for _ in range(bisections):
-        mid = math.sqrt(good * bad)
-        ok, reason = clean(mid)
-        if ok:
-            good = mid
-        else:
-            bad, bad_reason = mid, reason
-    return MarginResult(controller, label, good, bad, bad_reason)
+    period = good
+    while True:  # the last octave, upward
+        period = min(period * resolution, max_period_s)
+        ok, reason = clean(period)
+        if not ok:
+            return MarginResult(controller, label, good, period, reason)
+        good = period
