@@ -51,6 +51,7 @@ ehservo_add_test(ehservo_unit_tests
     test_pid.cpp
     test_adaptive_robust_law.cpp
     test_simulator.cpp
+    test_turning_phasor.cpp
   LIBS ehservo::ehservo)
 
 ehservo_add_test(ehservo_config_tests
