@@ -94,8 +94,8 @@ struct Trace {
   std::uint64_t funnel_clips = 0;
 
   // Setup: the only allocation of a simulation. Rows past rows_written are
-  // left unwritten: filling 20 MB the run overwrites anyway cost a Case 2
-  // run a fifth of its time.
+  // left unwritten: the run writes every row it reports, and filling a Case
+  // 2 trace (20 MB) first was a memset of about 1 ms, 5 % of the run.
   void allocate(Eigen::Index rows) { data.resize(rows, kTraceChannelCount); }
 };
 
