@@ -80,7 +80,8 @@ class Ppnarc {
     const ParameterVector& th = est_.theta();
     const ParameterVector th_err = est_.box().max_error(th);
     const Scalar nn1 = nn ? est_.network1().output(h1) : 0;  // Ŵ1ᵀh(X1), (19)
-    const Scalar ks2 = robust_gain_ks2(a.robust, th_err[0], x2, nn ? network_error_term(a.robust.w1_error_bound, h1) : 0);
+    const Scalar ks2 =
+        robust_gain_ks2(a.robust, th_err[0], x2, nn ? network_error_term(a.robust.w1_error_bound, h1) : 0);  // (37)
     // eq. (29): α2 = θ̂1·x2 − Ŵ1ᵀh(X1) + α̇1f − k2·z2 − ks2·z2. With (6) and
     // x3 = z3 + y3 + α2 this gives (33):
     //   ż2 = z3 + y3 − k2·z2 + θ̃1·x2 − W̃1ᵀh(X1) + ε + d1 − ks2·z2.

@@ -76,8 +76,8 @@ inline Reference evaluate(const TrajectoryParams& p, Scalar t) noexcept {
 // evaluate() along the samples t_k = k·h of a run: sin ωt and cos ωt from a
 // TurningPhasor, e^(−t/τ) by one multiply per sample, both anchored afresh
 // every TurningPhasor::kAnchorTurns samples. A Case 2 run spent a seventh
-// of its time in the sin, cos and exp of evaluate(); the values stay within
-// 1e-15 relative of it (test).
+// of its time in the sin, cos and exp of evaluate(); the values agree with
+// it to the rounding of ωt itself (test).
 class ReferenceGrid {
  public:
   ReferenceGrid(const TrajectoryParams& p, Scalar h) noexcept

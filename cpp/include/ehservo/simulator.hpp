@@ -6,10 +6,10 @@
 // `plant_substeps` classic RK4 steps with u_{k−d} held (zero-order hold; d =
 // input_delay_periods, u = 0 before the first command arrives). The
 // reference and the disturbances along the run come from a ReferenceGrid and
-// a DisturbanceGrid, within 1e-15 of evaluating them afresh at every
-// instant. The controller advances its own states inside update() (each controller
-// documents how). Nothing depends on wall time or on threads, so the same
-// inputs give bit-identical traces.
+// a DisturbanceGrid, which agree with evaluating them afresh at every
+// instant to the rounding of ωt. The controller advances its own states
+// inside update() (each controller documents how). Nothing depends on wall
+// time or on threads, so the same inputs give bit-identical traces.
 #pragma once
 
 #include <cmath>
