@@ -194,7 +194,7 @@ def ehservo_rt_latency(period_s: float, duration_s: float) -> tuple[dict, Latenc
         column = next(f).rstrip("\n").split(",").index("latency_us")
         for line in f:
             us = float(line.split(",")[column])
-            lat.add(int(us))
+            lat.add(int(us))  # whole µs, truncated, as cyclictest records them
             lat.maximum = max(lat.maximum, us)
     log_file.unlink()
     lat.late = int(overruns)
@@ -228,7 +228,7 @@ def loop_latency(duration_s: float, rounds: int = LOOP_ROUNDS) -> dict:
     if shutil.which("cyclictest") is None:
         raise RuntimeError("cyclictest is not installed (apt-get install rt-tests)")
     out = {}
-    window = max(1.0, duration_s / rounds)
+    window = max(1, round(duration_s / rounds))  # whole seconds: cyclictest's -D takes them
     for period in (1e-3, 2e-4):
         key = str(int(round(period * 1e6)))
         log(f"loop latency at {key} us: cyclictest and ehservo-rt --sim in turn, {rounds} x {window:g} s "

@@ -92,7 +92,7 @@ def test_estimates_outside_box_are_projected_when_asked():
 # and Case 3's C1 move by a few per cent under any round-off-level change
 # (C2's error comes in bursts after each velocity reversal, Case 3's C1
 # starts with the valve chattering in saturation), so they cannot show the
-# truncation error.
+# truncation error; C2's max |e| moves by 22 % when the period halves.
 SMOOTH_LOOPS = [(1, "C1"), (1, "C2"), (1, "C3"), (1, "PID"), (2, "C1"), (2, "C3"), (2, "C4"), (2, "PID"), (3, "PID")]
 
 

@@ -8,10 +8,10 @@ and max |u| stays within the valve's ±saturation_v over the whole run.
 Search: the period doubles from the scenario's own period until a run is not
 clean; the last octave is then walked upward in steps of `resolution` (2 %)
 to the first period that is not clean. Bisection would not do: near the edge
-clean and unclean periods alternate (Case 2's C1 at 0.8 ms survives or
-diverges with the period's last bit; 0.805-0.86 ms are clean, 0.88 ms is
-not), so a bisection lands on whichever edge it meets. The result is the
-largest period below which every period tried was clean. The plant keeps its integration step at or below the scenario's
+clean and unclean periods alternate (Case 2's C1 diverges at 0.800, 0.810
+and 0.815 ms and not at 0.805 or 0.820-0.830 ms), so a bisection lands on
+whichever edge it meets. The result is the largest period below which every
+period tried was clean. The plant keeps its integration step at or below the scenario's
 (plant_substeps grows with the period), so only the controller's sampling
 changes.
 """
@@ -84,16 +84,18 @@ def period_margin(
         return MarginResult(controller, label, None, base_period, reason)
     good = base_period
     while good < max_period_s:  # octaves
-        period = min(good * 2, max_period_s)
-        ok, reason = clean(period)
+        bad = min(good * 2, max_period_s)
+        ok, bad_reason = clean(bad)
         if not ok:
             break
-        good = period
+        good = bad
     else:
         return MarginResult(controller, label, good, None, "")
     period = good
-    while True:  # the last octave, upward
-        period = min(period * resolution, max_period_s)
+    while True:  # the last octave, upward; `bad` is known not to be clean
+        period = min(period * resolution, bad)
+        if period == bad:
+            return MarginResult(controller, label, good, bad, bad_reason)
         ok, reason = clean(period)
         if not ok:
             return MarginResult(controller, label, good, period, reason)

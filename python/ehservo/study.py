@@ -149,10 +149,13 @@ def _markdown(study: dict) -> str:
               "| case | controller | θ̂(0) as printed: largest clean | first unclean, why | θ̂(0) projected: largest clean "
               "| first unclean, why |", "|---|---|---|---|---|---|"]
 
+    def ms(period_s):  # five digits: the walk can end just below the octave that failed (0.79996 against 0.8 ms)
+        return f"{period_s * 1e3:.5g} ms"
+
     def cell(m):
         why = (m["reason"] or "").replace("|", "\\|")
-        unclean = f"{_fmt(m['first_unclean_period_s'])} s: {why}" if m["first_unclean_period_s"] else "—"
-        largest = f"{_fmt(m['largest_clean_period_s'])} s" if m["largest_clean_period_s"] else "none"
+        unclean = f"{ms(m['first_unclean_period_s'])}: {why}" if m["first_unclean_period_s"] else "—"
+        largest = ms(m["largest_clean_period_s"]) if m["largest_clean_period_s"] else "none"
         return f"{largest} | {unclean}"
 
     for r in study["margin"]:

@@ -126,8 +126,9 @@ class CpuLatencyRequest {
     if (fd_ >= 0) close(fd_);
   }
 
-  // "" on success, else why not.
+  // "" on success, else why not. A second call replaces the first request.
   std::string hold_zero() {
+    if (fd_ >= 0) close(fd_);
     fd_ = open("/dev/cpu_dma_latency", O_WRONLY | O_CLOEXEC);
     if (fd_ < 0) return std::string("/dev/cpu_dma_latency: ") + std::strerror(errno);
     const std::int32_t zero = 0;
