@@ -1,4 +1,7 @@
 cmake_minimum_required(VERSION 3.18)
+# The one place the version is written: pyproject.toml reads it from here
+# (scikit-build-core's regex provider), ehservo.__version__, ehservo-rt
+# --version and the Debian packages take it from PROJECT_VERSION.
 project(ehservo VERSION 0.1.0 LANGUAGES CXX)
 
 option(EHSERVO_BUILD_TESTS "Build the C++ unit tests (doctest, ctest)" ON)
@@ -9,11 +12,34 @@ option(EHSERVO_BUILD_BENCH "Build the benchmarks (Google Benchmark, callgrind dr
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 
+# The include directory of a header-only dependency found at <found>/<folder>.
+# Natively that is <found> itself. A cross compiler must not get the build
+# machine's /usr/include on its path (its C library headers would shadow the
+# target's), so there the folder is linked into a directory of the build tree.
+function(ehservo_header_only_dir out found folder)
+  if(CMAKE_CROSSCOMPILING)
+    set(stage "${CMAKE_BINARY_DIR}/header_only_deps")
+    file(MAKE_DIRECTORY "${stage}")
+    if(NOT EXISTS "${stage}/${folder}")
+      file(CREATE_LINK "${found}/${folder}" "${stage}/${folder}" SYMBOLIC)
+    endif()
+    set(${out} "${stage}" PARENT_SCOPE)
+  else()
+    set(${out} "${found}" PARENT_SCOPE)
+  endif()
+endfunction()
+
 # Our own targets (not a project that adds this directory): nothing here
 # reads libm's errno (results are checked with isfinite), and without it
 # sqrt is one instruction. Same bits, a Case 2 run 4 % faster.
+#
+# And the arithmetic is what the source writes: GCC fuses a·b − c·d into an
+# FMA wherever the target has one (aarch64, x86 with -march=native), which
+# changes results in the last bits and breaks a balanced cylinder's exact
+# rest (the arm64 unit tests caught this). Without fusion a run is the same
+# sequence of IEEE operations on every architecture.
 if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
-  add_compile_options(-fno-math-errno)
+  add_compile_options(-fno-math-errno -ffp-contract=off)
 endif()
 
 # The real-time library: headers only, on Eigen.
@@ -22,10 +48,12 @@ add_library(ehservo::ehservo ALIAS ehservo)
 target_include_directories(ehservo INTERFACE $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>)
 target_link_libraries(ehservo INTERFACE Eigen3::Eigen)
 target_compile_features(ehservo INTERFACE cxx_std_17)
+target_compile_definitions(ehservo INTERFACE EHSERVO_VERSION="${PROJECT_VERSION}")
 
-# Setup-time configuration (config.hpp, scenario.hpp): adds toml++, used in
+# Setup-time configuration (ehservo/config/): adds toml++, used in
 # its header-only form so nothing links against a shared toml++ at run time.
-find_path(EHSERVO_TOMLPLUSPLUS_INCLUDE_DIR toml++/toml.h REQUIRED)
+find_path(EHSERVO_TOMLPLUSPLUS_SYSTEM_DIR toml++/toml.h REQUIRED)
+ehservo_header_only_dir(EHSERVO_TOMLPLUSPLUS_INCLUDE_DIR "${EHSERVO_TOMLPLUSPLUS_SYSTEM_DIR}" toml++)
 add_library(ehservo_config INTERFACE)
 add_library(ehservo::config ALIAS ehservo_config)
 target_include_directories(ehservo_config SYSTEM INTERFACE ${EHSERVO_TOMLPLUSPLUS_INCLUDE_DIR})

@@ -1,15 +1,20 @@
 // ehservo-rt: the controller in a fixed-period real-time loop.
 //
-//   ehservo-rt --config RIG.toml --can IFACE [--duration S] [--log FILE] [--require-rt] [--priority N]
-//   ehservo-rt --config RIG.toml --sim [--duration S] [--log FILE] [--require-rt] [--priority N]
+//   ehservo-rt --config RIG.toml [--can IFACE] [--duration S|inf] [--log FILE] [--require-rt] [--priority N]
+//   ehservo-rt --config RIG.toml --sim [--period S] [--duration S|inf] [--log FILE] [--require-rt] [--priority N]
+//   ehservo-rt --check-config RIG.toml
+//   ehservo-rt --version
 //
-// With --can: the ControllerNode on a SocketCAN raw socket (NMT master, SYNC
-// producer, the valve RPDO from the sensor TPDOs). With --sim: the plant
-// in-process instead of the bus (software in the loop), the same controller.
+// On the bus (the rig file's can_interface, or --can): the ControllerNode on
+// a SocketCAN raw socket (NMT master, SYNC producer, the valve RPDO from the
+// sensor TPDOs). With --sim: the plant in-process instead of the bus
+// (software in the loop), the same controller. --check-config validates the
+// rig file and its scenario and exits (0 valid, 2 not), touching no bus: for
+// systemd's ExecStartPre. --duration inf runs until SIGINT or SIGTERM.
 // Each period: read → update → write, then clock_nanosleep to the next
 // absolute deadline. Setup (parsing, socket, buffers, mlockall, SCHED_FIFO,
 // the 0 µs CPU latency request) happens before the loop; the loop allocates
-// nothing. Telemetry goes to a
+// nothing. With --log, telemetry goes to a
 // preallocated buffer and is written as CSV after the loop. SIGINT/SIGTERM
 // end the loop; the safe-state frames are sent before exit.
 #include <csignal>
@@ -21,9 +26,12 @@
 #include <string>
 #include <vector>
 
-#include "ehservo/controller_node.hpp"
-#include "ehservo/realtime_loop.hpp"
-#include "ehservo/socketcan_transport.hpp"
+#include "ehservo/can/controller_node.hpp"
+#include "ehservo/can/socketcan_transport.hpp"
+#include "ehservo/config/rig_file.hpp"
+#include "ehservo/rt/realtime_loop.hpp"
+#include "ehservo/sim/scenario.hpp"
+#include "ehservo/sim/simulator.hpp"
 
 #ifdef EHSERVO_COUNT_ALLOCATIONS
 // A build that counts every operator new while the loop runs (bench/: "no
@@ -54,20 +62,24 @@ constexpr int kExitNoRt = 3;
 
 struct Options {
   std::string config;
-  std::string can;
+  std::string can;  // empty: the rig file's can_interface
   std::string log;
-  double duration_s = 10.0;
+  std::string check_config;
+  double duration_s = 10.0;  // infinity: until SIGINT/SIGTERM
   double period_s = 0;  // --sim only: a loop period other than the rig's SYNC period
   bool sim = false;
   bool require_rt = false;
   int priority = 80;
 };
 
+constexpr const char* kUsage =
+    "usage: ehservo-rt --config RIG.toml [--can IFACE | --sim [--period S]] [--duration S|inf] [--log FILE]\n"
+    "                  [--require-rt] [--priority N]\n"
+    "       ehservo-rt --check-config RIG.toml\n"
+    "       ehservo-rt --version\n";
+
 [[noreturn]] void usage_error(const std::string& message) {
-  std::fprintf(stderr, "ehservo-rt: error: %s\n", message.c_str());
-  std::fprintf(stderr,
-               "usage: ehservo-rt --config RIG.toml (--can IFACE | --sim [--period S]) [--duration S] [--log FILE] "
-               "[--require-rt] [--priority N]\n");
+  std::fprintf(stderr, "ehservo-rt: error: %s\n%s", message.c_str(), kUsage);
   std::exit(kExitUsage);
 }
 
@@ -80,12 +92,14 @@ double parse_number(const std::string& flag, const char* text) {
 
 Options parse(int argc, char** argv) {
   Options o;
+  int given = 0;  // options other than --check-config
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     auto value = [&](const char* flag) -> const char* {
       if (i + 1 >= argc) usage_error(std::string(flag) + " needs a value");
       return argv[++i];
     };
+    ++given;
     if (a == "--config") o.config = value("--config");
     else if (a == "--can") o.can = value("--can");
     else if (a == "--log") o.log = value("--log");
@@ -94,16 +108,26 @@ Options parse(int argc, char** argv) {
     else if (a == "--period") o.period_s = parse_number("--period", value("--period"));
     else if (a == "--sim") o.sim = true;
     else if (a == "--require-rt") o.require_rt = true;
-    else if (a == "-h" || a == "--help") {
-      std::printf("ehservo-rt --config RIG.toml (--can IFACE | --sim) [--duration S] [--log FILE] [--require-rt] "
-                  "[--priority N]\n");
+    else if (a == "--check-config") o.check_config = value("--check-config"), --given;
+    else if (a == "--version") {
+      std::printf("ehservo-rt %s\n", EHSERVO_VERSION);
+      std::exit(0);
+    } else if (a == "-h" || a == "--help") {
+      std::printf("%s", kUsage);
       std::exit(0);
     } else
       usage_error("unknown argument '" + a + "'");
   }
+  if (!o.check_config.empty()) {
+    if (given) usage_error("--check-config takes no other option: it only validates the rig file");
+    return o;
+  }
   if (o.config.empty()) usage_error("--config is required");
-  if (o.sim == !o.can.empty()) usage_error("give exactly one of --can IFACE and --sim");
-  if (!(o.duration_s > 0) || o.duration_s > 86400) usage_error("--duration must lie in (0, 86400] s");
+  if (o.sim && !o.can.empty()) usage_error("give at most one of --can IFACE and --sim");
+  if (!(o.duration_s > 0) || (o.duration_s > 86400 && o.duration_s != INFINITY))
+    usage_error("--duration must lie in (0, 86400] s, or be inf");
+  if (!o.log.empty() && o.duration_s == INFINITY)
+    usage_error("--log keeps every period's telemetry in memory until the end: give a finite --duration");
   if (o.priority < 1 || o.priority > 99) usage_error("--priority must lie in [1, 99]");
   if (o.period_s != 0 && !o.sim) usage_error("--period is for --sim only: on the bus the period is the SYNC period");
   if (o.period_s != 0 && !(o.period_s >= 1e-5 && o.period_s <= 1.0)) usage_error("--period must lie in [1e-5, 1] s");
@@ -149,27 +173,47 @@ void print_latency(const ehservo::LatencyHistogram& h, const ehservo::PeriodicCl
               static_cast<unsigned long long>(clock.skipped_periods()));
 }
 
+// The rig file loaded and validated, or every problem on stderr.
+std::optional<ehservo::RigConfig> load_rig(const std::string& path) {
+  ehservo::RigLoadResult loaded = ehservo::load_rig_file(path);
+  if (!loaded.issues.empty()) {
+    std::fprintf(stderr, "ehservo-rt: error: %zu problem%s in the configuration:\n", loaded.issues.size(),
+                 loaded.issues.size() == 1 ? "" : "s");
+    for (const ehservo::ConfigIssue& i : loaded.issues) std::fprintf(stderr, "  %s\n", i.str().c_str());
+  }
+  return std::move(loaded.config);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   using namespace ehservo;
   const Options opt = parse(argc, argv);
 
-  RigLoadResult loaded = load_rig_file(opt.config);
-  if (!loaded.issues.empty()) {
-    std::fprintf(stderr, "ehservo-rt: error: %zu problem%s in the configuration:\n", loaded.issues.size(),
-                 loaded.issues.size() == 1 ? "" : "s");
-    for (const ConfigIssue& i : loaded.issues) std::fprintf(stderr, "  %s\n", i.str().c_str());
-    return kExitUsage;
+  if (!opt.check_config.empty()) {  // for ExecStartPre: validate, touch nothing
+    const std::optional<RigConfig> checked = load_rig(opt.check_config);
+    if (!checked) return kExitUsage;
+    const ControllerSpec& spec = checked->controller_spec();
+    std::printf("ehservo-rt: %s is valid: rig %s, controller %s (%s) at %.0f us, CAN interface %s, predicted bus "
+                "load %.1f %%\n",
+                opt.check_config.c_str(), checked->name.c_str(), spec.key.c_str(), spec.label.c_str(),
+                checked->can.bus.sync_period_s * 1e6, checked->can_interface.c_str(),
+                100 * predicted_bus_load(checked->can));
+    return 0;
   }
-  const RigConfig& rig = *loaded.config;
+  const std::optional<RigConfig> loaded = load_rig(opt.config);
+  if (!loaded) return kExitUsage;
+  const RigConfig& rig = *loaded;
+  const std::string interface = opt.can.empty() ? rig.can_interface : opt.can;
+  const bool logging = !opt.log.empty();
   const double period_s = opt.period_s != 0 ? opt.period_s : rig.can.bus.sync_period_s;
   const auto period_ns = static_cast<std::int64_t>(period_s * 1e9 + 0.5);
-  const auto periods = static_cast<std::size_t>(opt.duration_s / period_s + 0.5);
+  const std::size_t periods = opt.duration_s == INFINITY ? SIZE_MAX
+                                                         : static_cast<std::size_t>(opt.duration_s / period_s + 0.5);
 
   // Setup: everything that allocates or may fail happens here.
   std::unique_ptr<SocketCanTransport> bus;
-  std::optional<ControllerNode> node;
+  std::optional<ControllerNode<AnyController>> node;
   if (!opt.sim) {
     bus = std::make_unique<SocketCanTransport>();
     std::vector<std::uint32_t> ids;
@@ -178,14 +222,14 @@ int main(int argc, char** argv) {
       ids.push_back(static_cast<std::uint32_t>(d->tpdo_cob_id));
       ids.push_back(canopen::heartbeat_cob_id(static_cast<std::uint8_t>(d->node_id)));
     }
-    const std::string err = bus->open(opt.can, ids);
+    const std::string err = bus->open(interface, ids);
     if (!err.empty()) {
-      std::fprintf(stderr, "ehservo-rt: error: %s\n", err.c_str());
+      std::fprintf(stderr, "ehservo-rt: error: CAN interface %s: %s\n", interface.c_str(), err.c_str());
       return 1;
     }
-    node.emplace(rig);
+    node.emplace(make_controller_node(rig));
   }
-  const ControllerSpec& spec = *rig.scenario.find(rig.controller);
+  const ControllerSpec& spec = rig.controller_spec();
   AnyController controller = make_controller(rig.scenario, spec, period_s);  // --sim only; the node has its own
   const AsymmetricCylinder plant = make_plant(rig.scenario);
   SimulationParams sim_params = rig.scenario.simulation;  // the plant keeps its RK4 step at any loop period
@@ -193,7 +237,7 @@ int main(int argc, char** argv) {
   sim_params.controller_period_s = period_s;
   sim_params.plant_substeps = std::max(1, static_cast<int>(std::lround(period_s / plant_step)));
   SampledPlant sim_plant(plant, rig.scenario.initial_state.plant_state(), sim_params);
-  std::vector<TelemetryRow> telemetry(periods);
+  std::vector<TelemetryRow> telemetry(logging ? periods : 0);
   auto histogram = std::make_unique<LatencyHistogram>();
 
   const std::string mem = lock_memory();
@@ -211,7 +255,7 @@ int main(int argc, char** argv) {
   std::signal(SIGTERM, on_signal);
   std::printf("ehservo-rt: %s, controller %s (%s), %.0f us period, %s, predicted bus load %.1f %%\n",
               rig.name.c_str(), spec.key.c_str(), spec.label.c_str(), period_s * 1e6,
-              opt.sim ? "plant in-process (--sim)" : ("SocketCAN " + opt.can).c_str(),
+              opt.sim ? "plant in-process (--sim)" : ("SocketCAN " + interface).c_str(),
               100 * predicted_bus_load(rig.can));
   std::fflush(stdout);
 
@@ -228,7 +272,7 @@ int main(int argc, char** argv) {
     histogram->add(late);
     // Time counts the periods an overrun skipped, so timeouts see a stall.
     const Scalar t = static_cast<Scalar>(clock.elapsed_periods() - 1) * period_s;
-    TelemetryRow& row = telemetry[k];
+    TelemetryRow row{};
     row.t = t;
     row.latency_us = static_cast<double>(late) / 1000.0;
     if (node) {
@@ -276,9 +320,8 @@ int main(int argc, char** argv) {
       const Scalar ts = static_cast<Scalar>(k) * period_s;
       const Reference r = evaluate(rig.scenario.trajectory, ts);
       const Measurement y = sim_plant.measure(ts);
-      const Scalar u = std::visit([&](auto& c) { return c.update(ts, r, y); }, controller);
-      const ControllerDiagnostics& d = std::visit([](auto& c) -> const ControllerDiagnostics& { return c.diagnostics(); },
-                                                  controller);
+      const Scalar u = controller.update(ts, r, y);
+      const ControllerDiagnostics& d = controller.diagnostics();
       sim_plant.hold(u, ts);
       row.t_run = ts;
       row.x1d = r.x;
@@ -296,6 +339,7 @@ int main(int argc, char** argv) {
       row.z2 = d.z2;
       row.z3 = d.z3;
     }
+    if (logging) telemetry[k] = row;
   }
 
 #ifdef EHSERVO_COUNT_ALLOCATIONS
@@ -326,7 +370,7 @@ int main(int argc, char** argv) {
     for (int i = 0; i < kNodeFaultCount; ++i)
       if (node->faults() & (1u << i)) std::printf("fault latched: %s\n", kNodeFaultNames[i]);
   }
-  if (!opt.log.empty()) {
+  if (logging) {
     if (!write_telemetry(opt.log, telemetry, k)) {
       std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry to %s: %s\n", opt.log.c_str(), std::strerror(errno));
       return 1;

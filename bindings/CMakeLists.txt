@@ -3,6 +3,7 @@ find_package(pybind11 CONFIG REQUIRED)
 
 pybind11_add_module(_core MODULE
   module.cpp
+  bind_config.cpp
   bind_plant.cpp
   bind_controllers.cpp
   bind_sim.cpp

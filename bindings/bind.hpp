@@ -8,12 +8,14 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
-#include "ehservo/config.hpp"
+#include "ehservo/config/rig_file.hpp"
+#include "ehservo/config/scenario_file.hpp"
 
 namespace ehservo::python {
 
 namespace py = pybind11;
 
+void bind_config(py::module_& m);
 void bind_plant(py::module_& m);
 void bind_controllers(py::module_& m);
 void bind_sim(py::module_& m);

@@ -1,5 +1,6 @@
 #include "bind.hpp"
-#include "ehservo/controller_node.hpp"
+#include "ehservo/can/controller_node.hpp"
+#include "ehservo/config/rig_file.hpp"
 
 namespace ehservo::python {
 namespace {
@@ -59,33 +60,6 @@ void bind_can(py::module_& m) {
         return s;
       });
 
-  py::class_<RigConfig>(m, "RigConfig", "A validated rig: the CANopen network and the scenario it runs.")
-      .def_readonly("source", &RigConfig::source)
-      .def_readonly("name", &RigConfig::name)
-      .def_readonly("controller", &RigConfig::controller)
-      .def_readonly("scenario", &RigConfig::scenario)
-      .def_property_readonly("predicted_bus_load", [](const RigConfig& r) { return predicted_bus_load(r.can); },
-                             "Worst-case bus load of one control period (SYNC, RPDO, TPDOs, heartbeats).")
-      .def(
-          "can_map",
-          [](const RigConfig& r) {
-            CanMap copy = r.can;
-            DictWriter w;
-            copy.visit(w);
-            return w.out;
-          },
-          "The CANopen network, as nested dicts in file order.");
-
-  m.def(
-      "load_rig",
-      [](const std::string& path, const ConfigOverrides& scenario_overrides) {
-        RigLoadResult r = load_rig_file(path, scenario_overrides);
-        if (!r.issues.empty()) raise_config_error(r.issues);
-        return *r.config;
-      },
-      py::arg("path"), py::arg("scenario_overrides") = ConfigOverrides{},
-      "Loads and validates a rig file and its scenario. Raises ConfigError listing every problem.");
-
   m.def("spool_counts", &cia408::spool_counts, py::arg("u"), py::arg("full_scale"),
         "The valve's spool setpoint 0x6300.1 for command u: INT16, 16384 = 100 % = full_scale, clamped to ±100 %.");
 
@@ -95,9 +69,10 @@ void bind_can(py::module_& m) {
     return py::tuple(names);
   }();
 
+  using ControllerNode = ehservo::ControllerNode<AnyController>;
   py::class_<ControllerNode>(m, "ControllerNode",
-                             "The controller as a CANopen NMT master and SYNC producer (controller_node.hpp).")
-      .def(py::init<const RigConfig&>(), py::arg("rig"))
+                             "The controller as a CANopen NMT master and SYNC producer (can/controller_node.hpp).")
+      .def(py::init(&make_controller_node), py::arg("rig"))
       .def("start", &ControllerNode::start, py::arg("t_s"), "Arms every timer at t_s and starts over.")
       .def("receive", &ControllerNode::receive, py::arg("frame"), py::arg("t_s"), "Consumes one received frame.")
       .def(

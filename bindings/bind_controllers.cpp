@@ -1,5 +1,5 @@
 #include "bind.hpp"
-#include "ehservo/scenario.hpp"
+#include "ehservo/sim/scenario.hpp"
 
 namespace ehservo::python {
 namespace {
@@ -56,7 +56,7 @@ void bind_controllers(py::module_& m) {
         if (!spec) throw py::key_error("no controller '" + key + "' in " + c.source);
         const Scalar h = period_s.value_or(c.simulation.controller_period_s);
         if (!(h > 0)) throw py::value_error("period_s must be > 0");
-        return std::visit([](auto&& ctrl) { return py::cast(std::move(ctrl)); }, make_controller(c, *spec, h));
+        return make_controller(c, *spec, h).visit([](auto& ctrl) { return py::cast(std::move(ctrl)); });
       },
       py::arg("config"), py::arg("key"), py::arg("period_s") = py::none(),
       "The scenario's controller `key` as a stand-alone object, sampled at period_s (default: the scenario's).");

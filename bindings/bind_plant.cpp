@@ -1,5 +1,5 @@
 #include "bind.hpp"
-#include "ehservo/scenario.hpp"
+#include "ehservo/sim/scenario.hpp"
 
 namespace ehservo::python {
 

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import csv
+import importlib.metadata
+import re
+import signal
 import socket
 import subprocess
 import sys
@@ -10,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+import ehservo
 from ehservo.scenarios import config_root
 
 # pip install . puts ehservo-rt next to the environment's python.
@@ -42,9 +46,11 @@ def test_sim_loop_tracks_and_reports_its_timing(tmp_path):
     ("args", "message"),
     [
         ([], "--config is required"),
-        (["--config", RIG], "give exactly one of --can IFACE and --sim"),
-        (["--config", RIG, "--sim", "--can", "vcan0"], "give exactly one of --can IFACE and --sim"),
+        (["--config", RIG, "--sim", "--can", "vcan0"], "give at most one of --can IFACE and --sim"),
         (["--config", RIG, "--sim", "--duration", "-1"], "--duration must lie in"),
+        (["--config", RIG, "--sim", "--duration", "1e6"], "--duration must lie in (0, 86400] s, or be inf"),
+        (["--config", RIG, "--sim", "--duration", "inf", "--log", "x.csv"], "give a finite --duration"),
+        (["--check-config", RIG, "--sim"], "--check-config takes no other option"),
         (["--config", RIG, "--sim", "--duration", "abc"], "--duration expects a number"),
         (["--config", RIG, "--sim", "--bogus"], "unknown argument '--bogus'"),
         (["--config", RIG, "--sim", "--priority", "120"], "--priority must lie in [1, 99]"),
@@ -54,6 +60,49 @@ def test_bad_arguments_exit_2_with_the_reason(args, message):
     run = rt(*args)
     assert run.returncode == 2
     assert message in run.stderr
+
+
+def test_one_version_everywhere():
+    # CMakeLists.txt's project(VERSION) is the one place it is written; pyproject reads it from there.
+    cmake = (Path(__file__).resolve().parents[1] / "CMakeLists.txt").read_text()
+    version = re.search(r"project\(ehservo VERSION ([0-9.]+)", cmake)[1]
+    assert importlib.metadata.version("ehservo") == version
+    assert ehservo.__version__ == version
+    run = rt("--version")
+    assert run.returncode == 0
+    assert run.stdout == f"ehservo-rt {version}\n"
+    cli = subprocess.run([str(RT.with_name("ehservo")), "--version"], capture_output=True, text=True, timeout=60)
+    assert cli.stdout == f"ehservo {version}\n"
+
+
+def test_check_config_validates_without_touching_the_bus():
+    run = rt("--check-config", RIG)
+    assert run.returncode == 0, run.stderr
+    assert f"{RIG} is valid: rig rig, controller C1 (PPNARC) at 1000 us, CAN interface can0" in run.stdout
+
+
+def test_check_config_lists_every_problem(tmp_path):
+    bad = tmp_path / "rig.toml"
+    bad.write_text(RIG.read_text().replace('can_interface = "can0"', 'can_interface = "can/0"')
+                   .replace('scenario = "scenario.toml"', 'scenario = "missing.toml"'))
+    run = rt("--check-config", bad)
+    assert run.returncode == 2
+    assert "2 problems in the configuration" in run.stderr
+    assert '"can/0" is not a network interface name' in run.stderr
+    assert "missing.toml: (file): cannot be opened" in run.stderr
+
+
+def test_duration_inf_runs_until_sigterm():
+    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("ehservo-rt: rig, controller C1")  # the loop is about to start
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopped by signal" in out
 
 
 def test_bad_config_lists_every_problem(tmp_path):
@@ -79,3 +128,10 @@ def test_can_mode_without_kernel_support_says_why():
     run = rt("--config", RIG, "--can", "vcan0", "--duration", 0.1)
     assert run.returncode == 1
     assert "does this kernel have CAN support?" in run.stderr
+
+
+@pytest.mark.skipif(_host_has_can(), reason="this host has CAN; the VM tests cover the bus")
+def test_without_can_or_sim_the_rig_files_interface_is_used():
+    run = rt("--config", RIG, "--duration", 0.1)
+    assert run.returncode == 1
+    assert "can0" in run.stderr and "does this kernel have CAN support?" in run.stderr

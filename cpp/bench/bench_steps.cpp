@@ -9,7 +9,7 @@
 // that recorded state, so it always sees the inputs in the state it saw them.
 // plant/derivative evaluates AsymmetricCylinder::derivative on the plant
 // states and applied commands of the PPNARC run over the same samples.
-// Controllers are the concrete types (std::get on AnyController): no std::visit.
+// Controllers are the concrete types (AnyController::get_if): no std::visit.
 //
 // Usage: bench_steps [Google Benchmark flags], e.g.
 //   --benchmark_format=json --benchmark_repetitions=5 --benchmark_report_aggregates_only=true

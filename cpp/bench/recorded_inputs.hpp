@@ -11,8 +11,8 @@
 #include <string>
 #include <vector>
 
-#include "ehservo/config.hpp"
-#include "ehservo/scenario.hpp"
+#include "ehservo/config/scenario_file.hpp"
+#include "ehservo/sim/scenario.hpp"
 
 namespace ehservo_bench {
 
@@ -52,7 +52,7 @@ template <class C>
 Recording<C> record(const CaseConfig& c, const std::string& label, std::vector<PlantSample>* plant_out = nullptr) {
   const ControllerSpec& spec = spec_by_label(c, label);
   AnyController any = make_controller(c, spec, c.simulation.controller_period_s);
-  C& ctrl = std::get<C>(any);
+  C& ctrl = *any.get_if<C>();
   const AsymmetricCylinder plant = make_plant(c);
   const Scalar h = c.simulation.controller_period_s;
   SampledPlant loop(plant, c.initial_state.plant_state(), c.simulation);

@@ -13,7 +13,8 @@
 #include <cstdlib>
 #include <optional>
 
-#include "ehservo/controller_node.hpp"
+#include "ehservo/can/controller_node.hpp"
+#include "ehservo/config/rig_file.hpp"
 
 namespace {
 
@@ -40,7 +41,7 @@ extern "C" int LLVMFuzzerInitialize(int*, char***) {
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
   using namespace ehservo;
-  ControllerNode node(*g_rig);
+  ControllerNode<AnyController> node = make_controller_node(*g_rig);
   const double period = g_rig->can.bus.sync_period_s;
   double t = 0;
   node.start(t);

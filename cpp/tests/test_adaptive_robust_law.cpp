@@ -1,6 +1,6 @@
 // adaptive_robust_law.hpp: the robust gains (37), (43), the control law (38),
 // the adaptation function (44) and the estimates behind them.
-#include "ehservo/adaptive_robust_law.hpp"
+#include "ehservo/control/adaptive_robust_law.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,12 +1,12 @@
 // asymmetric_cylinder.hpp: the simulated plant, eqs. (1)-(3), checked
 // against the model (6)-(7) the controllers are designed on.
-#include "ehservo/asymmetric_cylinder.hpp"
+#include "ehservo/plant/asymmetric_cylinder.hpp"
 
 #include <doctest/doctest.h>
 
 #include <cmath>
 
-#include "ehservo/cylinder_model.hpp"
+#include "ehservo/control/cylinder_model.hpp"
 #include "test_support.hpp"
 
 using namespace ehservo;

@@ -1,7 +1,7 @@
 // config.hpp: the scenario loader and validator. Bad files are made by
 // editing the text of case1.toml in memory, one violation at a time, then
 // all at once.
-#include "ehservo/config.hpp"
+#include "ehservo/config/scenario_file.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,6 +1,6 @@
 // discontinuous_projection.hpp: eq. (13), the sampled step of (14), and the
 // property (15) the Lyapunov argument needs.
-#include "ehservo/discontinuous_projection.hpp"
+#include "ehservo/control/discontinuous_projection.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,6 +1,6 @@
 // error_transformation.hpp: the linear transformation (10)-(11) and the
 // artanh barrier.
-#include "ehservo/error_transformation.hpp"
+#include "ehservo/control/error_transformation.hpp"
 
 #include <doctest/doctest.h>
 

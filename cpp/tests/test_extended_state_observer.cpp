@@ -5,7 +5,7 @@
 //   ė = (A − L·C)·e − B·x⁽⁴⁾-term,   det(sI − A + LC) = (s + ω0)⁴,
 // where the last state it tracks is x4 = x⃛1 (with model terms, the lumped
 // disturbance of the x3 channel).
-#include "ehservo/extended_state_observer.hpp"
+#include "ehservo/control/extended_state_observer.hpp"
 
 #include <doctest/doctest.h>
 

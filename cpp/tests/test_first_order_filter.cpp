@@ -1,6 +1,6 @@
 // first_order_filter.hpp: η·α̇f + αf = α, advanced by its exact
 // zero-order-hold solution.
-#include "ehservo/first_order_filter.hpp"
+#include "ehservo/control/first_order_filter.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,5 +1,5 @@
 // performance_function.hpp: eq. (8) and its slope.
-#include "ehservo/performance_function.hpp"
+#include "ehservo/control/performance_function.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,5 +1,5 @@
 // pid.hpp: the baseline position PID.
-#include "ehservo/pid.hpp"
+#include "ehservo/control/pid.hpp"
 
 #include <doctest/doctest.h>
 

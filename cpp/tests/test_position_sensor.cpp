@@ -1,5 +1,5 @@
 // position_sensor.hpp: Simulink-style band-limited white noise, seeded.
-#include "ehservo/position_sensor.hpp"
+#include "ehservo/plant/position_sensor.hpp"
 
 #include <doctest/doctest.h>
 

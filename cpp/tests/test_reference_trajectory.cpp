@@ -1,5 +1,5 @@
 // reference_trajectory.hpp: x1d and its first three derivatives.
-#include "ehservo/reference_trajectory.hpp"
+#include "ehservo/control/reference_trajectory.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,7 +1,7 @@
 // simulator.hpp: the fixed-step closed loop. (Determinism and the
 // no-allocation contract are in test_controllers.cpp.)
-#include "ehservo/open_loop_command.hpp"  // before simulator.hpp: see the header test
-#include "ehservo/simulator.hpp"
+#include "ehservo/control/open_loop_command.hpp"  // before simulator.hpp: see the header test
+#include "ehservo/sim/simulator.hpp"
 
 #include <doctest/doctest.h>
 

@@ -1,6 +1,6 @@
 // slnn.hpp: the single-hidden-layer networks of (16)-(21), one node per
 // normalised input.
-#include "ehservo/slnn.hpp"
+#include "ehservo/control/slnn.hpp"
 
 #include <doctest/doctest.h>
 

@@ -8,7 +8,7 @@
 #include <limits>
 #include <random>
 
-#include "ehservo/discontinuous_projection.hpp"
+#include "ehservo/control/discontinuous_projection.hpp"
 
 // |a − b| ≤ tol, printing both values on failure.
 #define CHECK_NEAR(a, b, tol)                                             \

@@ -6,6 +6,7 @@ package re-exports them and adds scenarios, metrics, reports and the CLI.
 
 from ehservo._core import (
     TRACE_CHANNELS,
+    __version__,
     ArcEsoNn,
     AsymmetricCylinder,
     CaseConfig,
@@ -21,6 +22,7 @@ from ehservo.scenarios import case_path, load_case, load_case_text, simulate
 
 __all__ = [
     "TRACE_CHANNELS",
+    "__version__",
     "ArcEsoNn",
     "AsymmetricCylinder",
     "CaseConfig",

@@ -313,6 +313,7 @@ def _execute(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO)
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Position control of a valve-controlled asymmetric hydraulic cylinder: "
                      "simulations, metrics, tables and figures.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {ehservo.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
@@ -353,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], bus-off@T, bus-error@T "
                         "(the last two on the virtual interface only).")
     rg.add_argument("--config", required=True, metavar="FILE", help="rig file, e.g. firmware_config/rig/rig.toml")
-    rg.add_argument("--can", required=True, metavar="IFACE", help="CAN channel, e.g. vcan0")
+    rg.add_argument("--can", metavar="IFACE", help="CAN channel, e.g. vcan0 (default: the rig file's can_interface)")
     rg.add_argument("--interface", default="socketcan", choices=["socketcan", "virtual"],
                     help="python-can interface (default: socketcan)")
     rg.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of rig time (default: run "

@@ -7,7 +7,7 @@
 #include <cmath>
 #include <cstdint>
 
-#include "ehservo/cylinder_params.hpp"
+#include "ehservo/plant/cylinder_params.hpp"
 #include "ehservo/types.hpp"
 
 namespace ehservo {

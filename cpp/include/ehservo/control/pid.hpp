@@ -8,9 +8,9 @@
 
 #include <algorithm>
 
-#include "ehservo/controller_diagnostics.hpp"
-#include "ehservo/cylinder_model.hpp"
-#include "ehservo/reference_trajectory.hpp"
+#include "ehservo/control/controller_diagnostics.hpp"
+#include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/reference_trajectory.hpp"
 
 namespace ehservo {
 

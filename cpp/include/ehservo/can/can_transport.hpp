@@ -5,7 +5,7 @@
 
 #include <cstdint>
 
-#include "ehservo/can_frame.hpp"
+#include "ehservo/can/can_frame.hpp"
 
 namespace ehservo {
 

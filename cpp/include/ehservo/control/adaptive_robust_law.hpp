@@ -15,10 +15,10 @@
 
 #include <cmath>
 
-#include "ehservo/controller_diagnostics.hpp"
-#include "ehservo/cylinder_model.hpp"
-#include "ehservo/discontinuous_projection.hpp"
-#include "ehservo/slnn.hpp"
+#include "ehservo/control/controller_diagnostics.hpp"
+#include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/discontinuous_projection.hpp"
+#include "ehservo/control/slnn.hpp"
 #include "ehservo/types.hpp"
 
 namespace ehservo {

@@ -10,8 +10,8 @@
 #include <algorithm>
 #include <cmath>
 
-#include "ehservo/cylinder_params.hpp"
-#include "ehservo/disturbance.hpp"
+#include "ehservo/plant/cylinder_params.hpp"
+#include "ehservo/plant/disturbance.hpp"
 #include "ehservo/types.hpp"
 
 namespace ehservo {

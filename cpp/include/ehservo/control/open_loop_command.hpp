@@ -2,9 +2,9 @@
 // cylinder, a valve step), through the same simulator as the controllers.
 #pragma once
 
-#include "ehservo/controller_diagnostics.hpp"
-#include "ehservo/cylinder_model.hpp"
-#include "ehservo/reference_trajectory.hpp"
+#include "ehservo/control/controller_diagnostics.hpp"
+#include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/reference_trajectory.hpp"
 
 namespace ehservo {
 

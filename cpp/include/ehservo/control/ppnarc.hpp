@@ -6,13 +6,13 @@
 
 #include <cmath>
 
-#include "ehservo/adaptive_robust_law.hpp"
-#include "ehservo/controller_diagnostics.hpp"
-#include "ehservo/cylinder_model.hpp"
-#include "ehservo/error_transformation.hpp"
-#include "ehservo/first_order_filter.hpp"
-#include "ehservo/performance_function.hpp"
-#include "ehservo/reference_trajectory.hpp"
+#include "ehservo/control/adaptive_robust_law.hpp"
+#include "ehservo/control/controller_diagnostics.hpp"
+#include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/error_transformation.hpp"
+#include "ehservo/control/first_order_filter.hpp"
+#include "ehservo/control/performance_function.hpp"
+#include "ehservo/control/reference_trajectory.hpp"
 
 namespace ehservo {
 

@@ -33,15 +33,17 @@
 // from NMT start, forgetting every received value.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
-#include <variant>
+#include <utility>
 
-#include "ehservo/can_frame.hpp"
-#include "ehservo/can_map.hpp"
-#include "ehservo/canopen.hpp"
-#include "ehservo/cia408_valve.hpp"
-#include "ehservo/config.hpp"
-#include "ehservo/scenario.hpp"
+#include "ehservo/can/can_frame.hpp"
+#include "ehservo/can/can_map.hpp"
+#include "ehservo/can/canopen.hpp"
+#include "ehservo/can/cia408_valve.hpp"
+#include "ehservo/control/controller_diagnostics.hpp"
+#include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/reference_trajectory.hpp"
 
 namespace ehservo {
 
@@ -117,14 +119,16 @@ struct NodeSample {
 inline constexpr std::size_t kNodeFramesCapacity = 8;
 using NodeFrames = FrameList<kNodeFramesCapacity>;
 
+// Controller: any type with reset(), update(t, reference, measurement) → u
+// and diagnostics() (every controller of control/, or AnyController), sampled
+// at the SYNC period. config/rig_file.hpp builds the node of a rig file.
+template <class Controller>
 class ControllerNode {
  public:
-  // Setup: builds the controller from the rig's scenario. Allocates nothing on
-  // the heap after this returns.
-  explicit ControllerNode(const RigConfig& rig)
-      : map_(rig.can),
-        trajectory_(rig.scenario.trajectory),
-        controller_(make_controller(rig.scenario, *rig.scenario.find(rig.controller), rig.can.bus.sync_period_s)) {}
+  // The network as a plain struct, the trajectory to follow, the controller.
+  // Allocates nothing, here or later.
+  ControllerNode(const CanMap& map, const TrajectoryParams& trajectory, Controller controller) noexcept
+      : map_(map), trajectory_(trajectory), controller_(std::move(controller)) {}
 
   // Arms every timer at t (the heartbeats included) and starts over.
   void start(Scalar t) noexcept {
@@ -251,9 +255,7 @@ class ControllerNode {
   const NodeCounters& counters() const noexcept { return counters_; }
   const NodeSample& sample() const noexcept { return sample_; }
   const CanMap& can_map() const noexcept { return map_; }
-  const ControllerDiagnostics& diagnostics() const noexcept {
-    return std::visit([](const auto& c) -> const ControllerDiagnostics& { return c.diagnostics(); }, controller_);
-  }
+  const ControllerDiagnostics& diagnostics() const noexcept { return controller_.diagnostics(); }
 
  private:
   enum Device { kValve, kPosition, kP1, kP2, kDeviceCount };
@@ -362,7 +364,7 @@ class ControllerNode {
         if (fresh_ != (1u << kDeviceCount) - 1) break;  // every device heard from since enabling began
         phase_ = NodePhase::kRunning;
         run_started_ = t;
-        std::visit([](auto& c) { c.reset(); }, controller_);
+        controller_.reset();
         run_step(t, out);
         return;
       default: break;
@@ -374,7 +376,7 @@ class ControllerNode {
   void run_step(Scalar t, NodeFrames& out) noexcept {
     const Scalar tr = t - run_started_;
     const Reference r = evaluate(trajectory_, tr);
-    const Scalar u = std::visit([&](auto& c) { return c.update(tr, r, y_); }, controller_);
+    const Scalar u = controller_.update(tr, r, y_);
     sample_.t_run = tr;
     sample_.reference = r;
     sample_.measurement = y_;
@@ -403,7 +405,7 @@ class ControllerNode {
 
   CanMap map_;
   TrajectoryParams trajectory_;
-  AnyController controller_;
+  Controller controller_;
   NodePhase phase_ = NodePhase::kStartup;
   bool started_ = false;
   std::uint32_t faults_ = 0;

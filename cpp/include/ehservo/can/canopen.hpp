@@ -7,7 +7,7 @@
 #include <cstdint>
 #include <cstring>
 
-#include "ehservo/can_frame.hpp"
+#include "ehservo/can/can_frame.hpp"
 
 namespace ehservo::canopen {
 

@@ -19,11 +19,11 @@
 
 #include <cmath>
 
-#include "ehservo/adaptive_robust_law.hpp"
-#include "ehservo/controller_diagnostics.hpp"
-#include "ehservo/cylinder_model.hpp"
-#include "ehservo/extended_state_observer.hpp"
-#include "ehservo/reference_trajectory.hpp"
+#include "ehservo/control/adaptive_robust_law.hpp"
+#include "ehservo/control/controller_diagnostics.hpp"
+#include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/extended_state_observer.hpp"
+#include "ehservo/control/reference_trajectory.hpp"
 
 namespace ehservo {
 

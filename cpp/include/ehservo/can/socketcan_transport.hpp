@@ -16,7 +16,7 @@
 #include <string>
 #include <vector>
 
-#include "ehservo/can_transport.hpp"
+#include "ehservo/can/can_transport.hpp"
 
 namespace ehservo {
 

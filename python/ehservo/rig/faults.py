@@ -1,0 +1,268 @@
+"""Faults the rig injects, scheduled at rig times: the CLI's spec strings
+(``parse_fault``), and the schedule the rig consults at each SYNC
+(``FaultSchedule``): windows in which a device drops its heartbeat, freezes
+its TPDO or reports a given value, or the valve cannot leave INIT; and
+one-off events (a valve fault, garbage frames, an error frame)."""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import can
+
+from ehservo.rig.devices import DEVICES, SIGNALS, check_device, encode
+from ehservo.rig.errors import FaultSpecError, RigError
+from ehservo.rig.network import ERROR_BUS_ERROR, ERROR_BUS_OFF, NMT_COB_ID, SYNC_COB_ID
+
+FAULT_KINDS = ("drop-heartbeat", "freeze", "garbage", "valve-fault", "implausible", "valve-not-ready",
+               "bus-off", "bus-error")
+
+FAULT_SPEC_HELP = (
+    "drop-heartbeat:DEVICE@T[..T2], freeze:DEVICE@T[..T2], garbage[:COUNT[,SEED]]@T, valve-fault@T, "
+    "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], bus-off@T, bus-error@T "
+    f"(DEVICE one of {', '.join(DEVICES)}; T rig time in s)")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One parsed fault: what, on which device (and signal), from at_s until until_s (None: to the end)."""
+
+    kind: str
+    at_s: float
+    until_s: Optional[float] = None
+    device: Optional[str] = None
+    signal: Optional[str] = None
+    value: Optional[float] = None
+    count: int = 16
+    seed: int = 0
+
+
+def _spec_seconds(spec: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise FaultSpecError(f"bad fault '{spec}': '{text}' is not a time in seconds") from None
+    if not math.isfinite(value) or value < 0:
+        raise FaultSpecError(f"bad fault '{spec}': the time must be finite and >= 0, got {text}")
+    return value
+
+
+def parse_fault(spec: str) -> FaultSpec:
+    """A fault spec of the CLI (FAULT_SPEC_HELP), e.g. 'drop-heartbeat:valve@2.0' or 'garbage:32,7@1.0'."""
+    head, at, when = spec.strip().partition("@")
+    if not at or not when:
+        raise FaultSpecError(f"bad fault '{spec}': no '@TIME' (expected {FAULT_SPEC_HELP})")
+    start_text, dots, end_text = when.partition("..")
+    at_s = _spec_seconds(spec, start_text)
+    until_s = _spec_seconds(spec, end_text) if dots else None
+    if until_s is not None and until_s <= at_s:
+        raise FaultSpecError(f"bad fault '{spec}': the end {until_s:g} s must come after the start {at_s:g} s")
+    kind, _, arg = head.partition(":")
+    if kind not in FAULT_KINDS:
+        raise FaultSpecError(f"bad fault '{spec}': unknown kind '{kind}' (expected {FAULT_SPEC_HELP})")
+    windowed = kind in ("drop-heartbeat", "freeze", "implausible", "valve-not-ready")
+    if until_s is not None and not windowed:
+        raise FaultSpecError(f"bad fault '{spec}': {kind} happens at one time, it takes no '..END'")
+    if kind in ("drop-heartbeat", "freeze"):
+        if arg not in DEVICES:
+            raise FaultSpecError(f"bad fault '{spec}': {kind} needs a device, one of {', '.join(DEVICES)}")
+        return FaultSpec(kind, at_s, until_s, device=arg)
+    if kind == "implausible":
+        target, eq, value_text = arg.partition("=")
+        device, _, signal_name = target.partition(".")
+        if device not in DEVICES or not eq:
+            raise FaultSpecError(f"bad fault '{spec}': expected implausible:DEVICE[.SIGNAL]=VALUE@T "
+                                 f"with DEVICE one of {', '.join(DEVICES)}")
+        try:
+            value = float(value_text)
+        except ValueError:
+            raise FaultSpecError(f"bad fault '{spec}': '{value_text}' is not a number (nan and inf are)") from None
+        signal_name = signal_name or SIGNALS[device][0]
+        if signal_name not in SIGNALS[device]:
+            raise FaultSpecError(f"bad fault '{spec}': {device} has no signal '{signal_name}' "
+                                 f"(it has {', '.join(SIGNALS[device])})")
+        return FaultSpec(kind, at_s, until_s, device=device, signal=signal_name, value=value)
+    if kind == "garbage":
+        count, seed = 16, 0
+        if arg:
+            count_text, _, seed_text = arg.partition(",")
+            try:
+                count, seed = int(count_text), int(seed_text) if seed_text else 0
+            except ValueError:
+                raise FaultSpecError(f"bad fault '{spec}': expected garbage[:COUNT[,SEED]]@T with integers") from None
+            if count < 1:
+                raise FaultSpecError(f"bad fault '{spec}': COUNT must be >= 1")
+        return FaultSpec(kind, at_s, count=count, seed=seed)
+    if arg:
+        raise FaultSpecError(f"bad fault '{spec}': {kind} takes no ':{arg}'")
+    return FaultSpec(kind, at_s, until_s)
+
+
+@dataclass(frozen=True)
+class _Window:
+    start: int  # first SYNC index affected
+    end: Optional[int] = None  # first SYNC index no longer affected; None: to the end
+
+    def active(self, k: int) -> bool:
+        return k >= self.start and (self.end is None or k < self.end)
+
+
+class FaultSchedule:
+    """The faults of one rig, by SYNC index k (rig time k · period_s)."""
+
+    def __init__(self, can_map: dict, period_s: float):
+        self.can_map = can_map
+        self.period_s = period_s
+        self._drop_heartbeat: dict[str, list[_Window]] = {d: [] for d in DEVICES}
+        self._freeze: dict[str, list[_Window]] = {d: [] for d in DEVICES}
+        self._implausible: dict[tuple[str, str], list[tuple[_Window, Any]]] = {}
+        self._not_ready: list[_Window] = []
+        self._events: dict[int, list] = {}
+
+    # -- what the rig asks at SYNC k ------------------------------------------------
+
+    def heartbeat_dropped(self, device: str, k: int) -> bool:
+        return any(w.active(k) for w in self._drop_heartbeat[device])
+
+    def frozen(self, device: str, k: int) -> bool:
+        return any(w.active(k) for w in self._freeze[device])
+
+    def valve_not_ready_at(self, k: int) -> bool:
+        return any(w.active(k) for w in self._not_ready)
+
+    def reported(self, device: str, signal_name: str, k: int, raw):
+        """The raw value `device` reports for `signal_name` at SYNC k: `raw`, unless a fault overrides it."""
+        for window, value in self._implausible.get((device, signal_name), ()):
+            if window.active(k):
+                return value
+        return raw
+
+    def events(self, k: int) -> tuple:
+        """The one-off events at SYNC k: ("valve-fault",), ("garbage", count, seed), ("error-frame", class)."""
+        return tuple(self._events.get(k, ()))
+
+    # -- scheduling -------------------------------------------------------------------
+
+    def _sync_at(self, at_s: float, what: str = "at_s") -> int:
+        """The first SYNC at or after rig time at_s."""
+        if not (isinstance(at_s, (int, float)) and math.isfinite(at_s) and at_s >= 0):
+            raise RigError(f"{what} must be a finite rig time >= 0 s, got {at_s!r}")
+        return max(0, math.ceil(at_s / self.period_s - 1e-9))
+
+    def _window(self, at_s: float, until_s: Optional[float]) -> _Window:
+        start = self._sync_at(at_s)
+        if until_s is None:
+            return _Window(start)
+        end = self._sync_at(until_s, "until_s")
+        if end <= start:
+            raise RigError(f"until_s = {until_s:g} s must come at least one SYNC after at_s = {at_s:g} s")
+        return _Window(start, end)
+
+    def drop_heartbeat(self, device: str, at_s: float, *, until_s: Optional[float] = None) -> None:
+        """From rig time at_s (until until_s) `device` sends no heartbeat; it keeps its PDOs."""
+        check_device(device)
+        self._drop_heartbeat[device].append(self._window(at_s, until_s))
+
+    def freeze(self, device: str, at_s: float, *, until_s: Optional[float] = None) -> None:
+        """From at_s (until until_s) `device` sends no TPDO; it keeps its heartbeat."""
+        check_device(device)
+        self._freeze[device].append(self._window(at_s, until_s))
+
+    def implausible(self, device: str, at_s: float, value: float, *, signal: Optional[str] = None,
+                    until_s: Optional[float] = None) -> None:
+        """From at_s (until until_s) `device` reports `value` (SI units; for the valve: u) for `signal`
+        (default: its first): an out-of-range number, or NaN for a real32 signal."""
+        check_device(device)
+        signal = signal or SIGNALS[device][0]
+        if signal not in SIGNALS[device]:
+            raise RigError(f"{device} has no signal '{signal}' (it has {', '.join(SIGNALS[device])})")
+        if device != "valve" and self.can_map[device][signal]["encoding"] != "real32" and not math.isfinite(value):
+            raise RigError(f"{device}.{signal} is {self.can_map[device][signal]['encoding']}: "
+                           f"it cannot carry {value}; give an out-of-range number")
+        raw = encode(self.can_map, device, signal, value)
+        self._implausible.setdefault((device, signal), []).append((self._window(at_s, until_s), raw))
+
+    def valve_fault(self, at_s: float) -> None:
+        """At at_s the valve reports a fault: its DSM goes to FAULT_HOLD, the status word says so, an EMCY goes out."""
+        self._events.setdefault(self._sync_at(at_s), []).append(("valve-fault",))
+
+    def valve_not_ready(self, at_s: float = 0.0, *, until_s: Optional[float] = None) -> None:
+        """From at_s (until until_s) the valve cannot leave INIT (as with its supply off): enabling must time out."""
+        self._not_ready.append(self._window(at_s, until_s))
+
+    def garbage(self, at_s: float, count: int = 16, seed: int = 0) -> None:
+        """At at_s, `count` garbage frames (seeded, ``garbage_frames``)."""
+        if count < 1:
+            raise RigError(f"count must be >= 1, got {count}")
+        self._events.setdefault(self._sync_at(at_s), []).append(("garbage", int(count), int(seed)))
+
+    def error_frame(self, at_s: float, error_class: int = ERROR_BUS_OFF) -> None:
+        """At at_s an error frame (SocketCAN error class, 0x040 bus-off, 0x080 bus error) goes on the bus.
+
+        For the virtual bus, where it reaches every other Bus object; on SocketCAN
+        error frames come from the CAN controller, not from another node."""
+        self._events.setdefault(self._sync_at(at_s), []).append(("error-frame", int(error_class)))
+
+    def add(self, fault: str | FaultSpec) -> None:
+        """Schedules a fault given as a spec string (parse_fault) or a FaultSpec."""
+        f = parse_fault(fault) if isinstance(fault, str) else fault
+        if f.kind == "drop-heartbeat":
+            self.drop_heartbeat(f.device, f.at_s, until_s=f.until_s)
+        elif f.kind == "freeze":
+            self.freeze(f.device, f.at_s, until_s=f.until_s)
+        elif f.kind == "implausible":
+            self.implausible(f.device, f.at_s, f.value, signal=f.signal, until_s=f.until_s)
+        elif f.kind == "valve-fault":
+            self.valve_fault(f.at_s)
+        elif f.kind == "valve-not-ready":
+            self.valve_not_ready(f.at_s, until_s=f.until_s)
+        elif f.kind == "garbage":
+            self.garbage(f.at_s, f.count, f.seed)
+        elif f.kind == "bus-off":
+            self.error_frame(f.at_s, ERROR_BUS_OFF)
+        elif f.kind == "bus-error":
+            self.error_frame(f.at_s, ERROR_BUS_ERROR)
+        else:  # pragma: no cover - parse_fault knows every kind
+            raise FaultSpecError(f"unknown fault kind {f.kind!r}")
+
+
+def garbage_frames(can_map: dict, count: int, seed: int) -> list[tuple[can.Message, dict]]:
+    """`count` seeded garbage frames, each with what it is: wrong DLCs on COB-IDs the controller consumes,
+    remote frames on them, unknown 11- and 29-bit identifiers (the controller counts them as malformed or
+    unknown, ``node_sees``)."""
+    rng = random.Random(seed)
+    cm = can_map
+    controller = int(cm["bus"]["controller_node_id"])
+    known = {}  # COB-IDs the controller consumes → the DLC it expects
+    for d in DEVICES:
+        known[cm[d]["tpdo_cob_id"]] = cm[d]["tpdo_dlc"]
+        known[0x700 + cm[d]["node_id"]] = 1
+    reserved = set(known) | {NMT_COB_ID, SYNC_COB_ID, 0x100, 0x7E4, 0x7E5, cm["valve"]["rpdo_cob_id"],
+                             0x080 + controller, 0x700 + controller}
+    for d in DEVICES:
+        reserved |= {0x600 + cm[d]["node_id"], 0x580 + cm[d]["node_id"], 0x080 + cm[d]["node_id"]}
+    frames = []
+    for _ in range(count):
+        kind = rng.choice(("wrong-dlc", "remote", "unknown", "unknown-extended"))
+        remote, extended = kind == "remote", kind == "unknown-extended"
+        if kind in ("wrong-dlc", "remote"):
+            cob_id = rng.choice(sorted(known))
+            dlcs = [n for n in range(9) if n != known[cob_id]] if kind == "wrong-dlc" else list(range(9))
+            dlc = rng.choice(dlcs)
+            node_sees = "malformed"
+        else:
+            while True:
+                cob_id = rng.randrange(0x800, 1 << 29) if extended else rng.randrange(1, 0x800)
+                if extended or cob_id not in reserved:
+                    break
+            dlc = rng.randrange(9)
+            remote = rng.random() < 0.25
+            node_sees = "unknown"
+        data = b"" if remote else bytes(rng.randrange(256) for _ in range(dlc))
+        frames.append((can.Message(arbitration_id=cob_id, is_extended_id=extended, is_remote_frame=remote,
+                                   dlc=dlc, data=data),
+                       {"id": cob_id, "dlc": dlc, "remote": remote, "extended": extended, "node_sees": node_sees}))
+    return frames

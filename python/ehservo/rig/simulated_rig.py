@@ -1,0 +1,421 @@
+"""The simulated test rig: the cylinder behind the CANopen devices of rig.toml.
+
+``SimulatedRig(rig_config, bus)`` puts four CANopen devices on a python-can bus
+(the CiA 408 valve, the position sensor, the two pressure transducers), each a
+``canopen.LocalNode`` built from its EDS file beside rig.toml, and owns the
+plant (``ehservo.AsymmetricCylinder`` of the rig's scenario). The controller
+node (``ehservo._core.ControllerNode``, or the real-time executable) is the NMT
+master and SYNC producer; the rig runs in lock-step with its SYNCs:
+
+* Boot: every device sends its boot-up message (0x700 + node, [0x00]) and
+  enters PRE-OPERATIONAL; NMT Start (0x000 [0x01, node or 0]) makes it
+  OPERATIONAL. Heartbeats carry the NMT state; a device sends one on boot, on
+  every NMT state change (as CANopenNode does) and then every 0x1017 producer
+  heartbeat time, counted in SYNC periods. canopen's own heartbeat producer is
+  a wall-clock thread and is not used.
+* SYNC k (rig time t = k · sync_period_s): the valve's RPDO received since the
+  last SYNC takes effect (synchronous RPDO, transmission type 1): its control
+  word steps the device state machine, its setpoint becomes the spool command
+  while the valve is ACTIVE (otherwise the spool is centred, u = 0). Then each
+  OPERATIONAL device writes its process values into its object dictionary (the
+  plant's state at t, coded as rig.toml says: raw = round((value − offset) /
+  scale) for integers, float32 for real32) and sends its TPDO1 from those
+  entries. Then the plant advances one period with u held:
+  ``plant.step(state, u, t, sync_period_s, plant_substeps)``.
+
+Nothing depends on wall time: the same frames give the same rehearsal on any
+machine. Faults are scheduled at rig times (``rig.faults``, a FaultSchedule:
+``drop_heartbeat``, ``freeze``, ``garbage``, ``valve_fault``, ``implausible``,
+``valve_not_ready``, ``error_frame``; or ``rig.add_fault`` with the CLI's spec
+strings), and ``rig.record`` keeps what the rig saw and did, for tests and for
+the operator.
+
+The scenario's position-noise block is not applied: the rig reports the plant's
+position itself (the rig scenario has no noise).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import can
+import numpy as np
+
+from ehservo import _core
+from ehservo.rig.devices import (
+    DEVICES,
+    EMCY_VALVE_FAULT,
+    NMT_CODES,
+    PERCENT_FULL_SCALE_COUNTS,
+    SIGNAL_OBJECTS,
+    VALVE_ACTUAL,
+    VALVE_CONTROL_WORD,
+    VALVE_DEVICE_MODE,
+    VALVE_SETPOINT,
+    VALVE_STATUS_WORD,
+    Device,
+    RigNode,
+    encode,
+)
+from ehservo.rig.eds import check_device_eds, eds_path
+from ehservo.rig.errors import RigConfigError, RigError
+from ehservo.rig.faults import FaultSchedule, FaultSpec, garbage_frames
+from ehservo.rig.network import NMT_COB_ID, SYNC_COB_ID, RigNetwork, consumed_dlcs, emcy_cob_ids, open_log
+from ehservo.rig.valve import ValveDsm, ValveState
+
+
+# -- the record ----------------------------------------------------------------------
+
+
+@dataclass
+class RigRecord:
+    """What the rig saw and did. Times are rig times (SYNC count × period)."""
+
+    syncs: int = 0
+    trace: list = field(default_factory=list)  # (t_s, x_m, u) per SYNC: x at the SYNC, u held until the next
+    valve_states: list = field(default_factory=list)  # the DSM state after each SYNC's evaluation
+    valve_state: str = ValveState.NOT_READY.name
+    control_word: Optional[int] = None  # of the last valve RPDO received
+    setpoint_counts: Optional[int] = None
+    control_words: list = field(default_factory=list)  # (t_s, control word, setpoint counts) of every valve RPDO
+    nmt: dict = field(default_factory=dict)  # device → NMT state name
+    heartbeats: dict = field(default_factory=dict)  # device → [(t_s, state)] sent, the boot-up included
+    tpdos: dict = field(default_factory=dict)  # device → TPDOs sent
+    emcy_sent: list = field(default_factory=list)  # (t_s, cob_id, error code)
+    emcy_received: list = field(default_factory=list)  # (t_s, cob_id, error code, error register, vendor bytes)
+    controller_heartbeats: int = 0
+    ignored: list = field(default_factory=list)  # (t_s, cob_id, why) frames the rig did not act on
+    garbage: list = field(default_factory=list)  # dicts: t_s, id, dlc, remote, extended, node_sees
+    error_frames: list = field(default_factory=list)  # (t_s, error class) injected
+    frames_received: int = 0
+    frames_sent: int = 0
+
+
+# -- the rig -------------------------------------------------------------------------
+
+
+class SimulatedRig:
+    """The rig's devices and plant on `bus`, in lock-step with the controller's SYNCs (module docstring).
+
+    rig_config: ``ehservo._core.load_rig(path)``; bus: a python-can Bus (the rig
+    owns the devices, not the bus: close the bus yourself). log: an optional
+    .asc or .blf path that gets every frame the rig receives and sends, stamped
+    with rig time; closed by ``close()``. devices: the devices to simulate (leave
+    one out for "a device that never speaks"). eds_dir: where the EDS files are
+    (default: beside rig.toml). Building checks every EDS against rig.toml
+    (RigConfigError) and boots the devices (their boot-up messages go out).
+    """
+
+    def __init__(self, rig_config, bus: can.BusABC, *, log: Optional[str | Path] = None,
+                 devices: Iterable[str] = DEVICES, eds_dir: Optional[str | Path] = None):
+        devices = tuple(devices)
+        for d in devices:
+            if d not in DEVICES:
+                raise RigError(f"unknown device '{d}' (one of {', '.join(DEVICES)})")
+        self.rig_config = rig_config
+        self.bus = bus
+        self.can_map = rig_config.can_map()
+        self.period_s = float(self.can_map["bus"]["sync_period_s"])
+        scenario = rig_config.scenario.to_dict()
+        self.plant = _core.AsymmetricCylinder(rig_config.scenario)
+        init = scenario["initial_state"]
+        self.state = np.array([init["position_m"], init["velocity_m_s"], init["p1_pa"], init["p2_pa"], 0.0, 0.0])
+        self.substeps = int(scenario["simulation"]["plant_substeps"])
+        self.full_scale = float(self.can_map["valve"]["full_scale_command"])
+        self.record = RigRecord()
+        self._syncs = 0
+        self._stop = threading.Event()
+        self._log = None
+
+        self.network = RigNetwork(bus, self._send)
+        self.devices: dict[str, Device] = {}
+        problems = []
+        for name in devices:
+            params = self.can_map[name]
+            path = eds_path(rig_config, name, Path(eds_dir) if eds_dir is not None else None)
+            node = RigNode(params["node_id"], path)
+            problems += check_device_eds(name, node.object_dictionary, params, eds_path=str(path),
+                                         rig_path=str(rig_config.source))
+            self.devices[name] = Device(name, params, node)
+        if problems:
+            raise RigConfigError(problems)
+
+        self.faults = FaultSchedule(self.can_map, self.period_s)
+        self._dsm = ValveDsm()
+        self._valve_rpdo: Optional[list[tuple[int, int, bytes]]] = None
+
+        self._log = open_log(log) if log is not None else None
+        for name, dev in self.devices.items():
+            self.network[dev.node.id] = dev.node  # subscribes its NMT slave and SDO server
+            dev.node.tpdo.read(from_od=True)
+            dev.node.rpdo.read(from_od=True)  # subscribes the enabled RPDOs
+            self.record.heartbeats[name] = []
+            self.record.tpdos[name] = 0
+        if "valve" in self.devices:
+            self.devices["valve"].node.rpdo[1].add_callback(self._on_valve_rpdo)
+        # After the nodes' own NMT handlers: sees each state change they made.
+        self.network.subscribe(NMT_COB_ID, self._after_nmt)
+        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+        controller = int(self.can_map["bus"]["controller_node_id"])
+        self.network.subscribe(0x700 + controller, self._on_controller_heartbeat)
+        for emcy_id in emcy_cob_ids(controller, self.devices.values()):
+            self.network.subscribe(emcy_id, self._on_emcy)
+        self._consumed = consumed_dlcs(self.devices.values(), controller)
+        for dev in self.devices.values():
+            self._boot(dev)
+
+    # -- time, stop, log ---------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Rig time: SYNCs processed × sync period (during a SYNC: that SYNC's time)."""
+        return self._syncs * self.period_s
+
+    @property
+    def syncs(self) -> int:
+        return self._syncs
+
+    def request_stop(self) -> None:
+        """Makes run() return after the frame in hand (safe from a signal handler)."""
+        self._stop.set()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop.is_set()
+
+    def close(self) -> None:
+        """Stops the rig and closes the bus log (flushed). The bus stays open: it is the caller's."""
+        self._stop.set()
+        if self._log is not None:
+            self._log.stop()
+            self._log = None
+
+    stop = close
+
+    def __enter__(self) -> "SimulatedRig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _logged(self, msg: can.Message, is_rx: bool) -> None:
+        if self._log is not None:
+            self._log.on_message_received(can.Message(
+                timestamp=self.t_s, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, dlc=msg.dlc,
+                data=msg.data, is_rx=is_rx, check=False))
+
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = self.t_s
+        self.bus.send(msg)
+        self.record.frames_sent += 1
+        self._logged(msg, is_rx=False)
+
+    # -- receiving ---------------------------------------------------------------
+
+    def poll(self, timeout: Optional[float] = 0.0) -> int:
+        """Processes every frame pending on the bus (waiting up to `timeout` s for the first); returns how many."""
+        return self._poll(timeout, None)
+
+    def run(self, duration_s: Optional[float] = None, *, poll_timeout_s: float = 0.1) -> RigRecord:
+        """Runs until `duration_s` of rig time passed (None: forever) or request_stop(); returns the record."""
+        end = None if duration_s is None else self._syncs + round(duration_s / self.period_s)
+        while not self._stop.is_set() and (end is None or self._syncs < end):
+            self._poll(poll_timeout_s, end)
+        return self.record
+
+    def _poll(self, timeout: Optional[float], until_sync: Optional[int]) -> int:
+        processed = 0
+        msg = self.bus.recv(timeout)
+        while msg is not None:
+            self._receive(msg)
+            processed += 1
+            if self._stop.is_set() or (until_sync is not None and self._syncs >= until_sync):
+                break
+            msg = self.bus.recv(0.0)
+        return processed
+
+    def _receive(self, msg: can.Message) -> None:
+        self.record.frames_received += 1
+        self._logged(msg, is_rx=True)
+        cob_id = msg.arbitration_id
+        why = None
+        if msg.is_error_frame:
+            why = "error frame"
+        elif msg.is_remote_frame:
+            why = "remote frame"
+        elif msg.is_extended_id:
+            why = "29-bit identifier"
+        elif cob_id not in self._consumed:
+            why = "not consumed"
+        elif msg.dlc not in self._consumed[cob_id]:
+            why = f"DLC {msg.dlc}"
+        if why is not None:
+            self.record.ignored.append((self.t_s, cob_id, why))
+            return
+        self.network.notify(cob_id, msg.data, self.t_s)
+
+    def _on_controller_heartbeat(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        self.record.controller_heartbeats += 1
+
+    def _on_emcy(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        payload = bytes(data) + bytes(8 - len(data))
+        code = payload[0] | payload[1] << 8
+        self.record.emcy_received.append((timestamp, cob_id, code, payload[2], payload[3:8]))
+
+    # -- NMT and heartbeats ------------------------------------------------------
+
+    def _boot(self, dev: Device) -> None:
+        """Power-on or NMT reset: boot-up message, PRE-OPERATIONAL, the valve's DSM to INIT."""
+        dev.node.nmt.state = "INITIALISING"  # canopen sends the boot-up message (0x700 + node, [0x00])
+        self.record.heartbeats[dev.name].append((self.t_s, NMT_CODES["INITIALISING"]))
+        dev.node.nmt.state = "PRE-OPERATIONAL"
+        dev.nmt_state = dev.node.nmt.state
+        dev.syncs_since_heartbeat = 0
+        self.record.nmt[dev.name] = dev.nmt_state
+        if dev.name == "valve":
+            self._dsm.boot()
+            self._valve_rpdo = None
+            self._write_valve_status()
+
+    def _after_nmt(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        command = data[0]
+        for dev in self.devices.values():
+            state = dev.node.nmt.state
+            if state == dev.nmt_state:
+                continue
+            if state == "INITIALISING":  # reset node (0x81) or reset communication (0x82)
+                if command == 0x81:
+                    dev.node.data_store.clear()
+                else:
+                    for index in [i for i in dev.node.data_store if 0x1000 <= i <= 0x1FFF]:
+                        del dev.node.data_store[index]
+                self._boot(dev)
+                continue
+            dev.nmt_state = state
+            self.record.nmt[dev.name] = state
+            self._heartbeat(dev)
+
+    def _heartbeat(self, dev: Device) -> None:
+        dev.syncs_since_heartbeat = 0
+        if self.faults.heartbeat_dropped(dev.name, self._syncs):
+            return
+        state = NMT_CODES[dev.node.nmt.state]
+        self.network.send_message(0x700 + dev.node.id, bytes([state]))
+        self.record.heartbeats[dev.name].append((self.t_s, state))
+
+    def _heartbeat_syncs(self, dev: Device) -> int:
+        """The producer heartbeat time (0x1017, as the NMT slave holds it) in SYNC periods; 0: none."""
+        ms = dev.node.nmt.heartbeat_time_ms
+        return max(1, round(ms * 1e-3 / self.period_s)) if ms else 0
+
+    # -- the valve -----------------------------------------------------------------
+
+    def _on_valve_rpdo(self, pdo) -> None:
+        valve = self.devices["valve"]
+        if not valve.operational:
+            self.record.ignored.append((self.t_s, pdo.cob_id, "RPDO while not OPERATIONAL"))
+            return
+        self._valve_rpdo = [(var.index, var.subindex, bytes(var.get_data())) for var in pdo.map]
+        word = int.from_bytes(bytes(pdo.data[0:2]), "little")
+        counts = int.from_bytes(bytes(pdo.data[2:4]), "little", signed=True)
+        self.record.control_word, self.record.setpoint_counts = word, counts
+        self.record.control_words.append((self.t_s, word, counts))
+
+    def _write_valve_status(self) -> None:
+        node = self.devices["valve"].node
+        node.write(*VALVE_STATUS_WORD, self._dsm.state.status_word)
+        self.record.valve_state = self._dsm.state.name
+
+    def _valve_sync(self, k: int) -> float:
+        """The valve's part of SYNC k: RPDO data takes effect, the DSM steps; returns the spool command u."""
+        valve = self.devices["valve"]
+        node = valve.node
+        if self._valve_rpdo is not None:
+            for index, subindex, data in self._valve_rpdo:
+                node.set_data(index, subindex, data)
+            self._valve_rpdo = None
+        self._dsm.not_ready = self.faults.valve_not_ready_at(k)
+        was_fault = self._dsm.state.is_fault
+        self._dsm.evaluate(node.read(*VALVE_CONTROL_WORD))
+        for event in self.faults.events(k):
+            if event[0] == "valve-fault":
+                self._dsm.fault()
+        if self._dsm.state.is_fault and not was_fault:
+            node.write(0x1001, 0, 0x01)  # error register: generic error
+            self._emcy(valve, EMCY_VALVE_FAULT, 0x01)
+        elif was_fault and not self._dsm.state.is_fault:
+            node.write(0x1001, 0, 0x00)
+            self._emcy(valve, 0x0000, 0x00)  # error reset
+        active = self._dsm.state is ValveState.ACTIVE and node.read(*VALVE_DEVICE_MODE) == 1
+        counts = node.read(*VALVE_SETPOINT) if active else 0
+        node.write(*VALVE_ACTUAL, self.faults.reported("valve", "spool", k, counts))
+        self._write_valve_status()
+        return counts / PERCENT_FULL_SCALE_COUNTS * self.full_scale
+
+    def _emcy(self, dev: Device, code: int, register: int) -> None:
+        dev.node.emcy.send(code, register)
+        self.record.emcy_sent.append((self.t_s, dev.node.emcy.cob_id, code))
+
+    # -- sensors -------------------------------------------------------------------
+
+    def _sample(self, dev: Device, k: int, values: dict) -> None:
+        for signal_name, value in values.items():
+            index, subindex = SIGNAL_OBJECTS[(dev.name, signal_name)]
+            dev.node.write(index, subindex,
+                           self.faults.reported(dev.name, signal_name, k, encode(self.can_map, dev.name, signal_name, value)))
+
+    def _transmit_tpdo(self, dev: Device, k: int) -> None:
+        if self.faults.frozen(dev.name, k):
+            return
+        pdo = dev.tpdo
+        for var in pdo.map:  # the mapped object dictionary entries, as they are now
+            var.set_data(dev.node.get_data(var.index, var.subindex))
+        pdo.transmit()
+        self.record.tpdos[dev.name] += 1
+
+    # -- SYNC ----------------------------------------------------------------------
+
+    def _on_sync(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        k = self._syncs
+        t = self.t_s
+        u = self._valve_sync(k) if "valve" in self.devices else 0.0
+        x, v, p1, p2 = (float(s) for s in self.state[:4])
+        signals = {"position_sensor": {"position": x, "velocity": v},
+                   "pressure_p1": {"pressure": p1}, "pressure_p2": {"pressure": p2}}
+        for dev in self.devices.values():
+            if dev.name != "valve":
+                self._sample(dev, k, signals[dev.name])
+            if dev.operational:
+                self._transmit_tpdo(dev, k)
+        for dev in self.devices.values():
+            every = self._heartbeat_syncs(dev)
+            dev.syncs_since_heartbeat += 1
+            if every and dev.syncs_since_heartbeat >= every:
+                self._heartbeat(dev)
+        for event in self.faults.events(k):
+            if event[0] == "garbage":
+                self._send_garbage(*event[1:])
+            elif event[0] == "error-frame":
+                self._send(can.Message(arbitration_id=event[1], is_error_frame=True, dlc=8, data=bytes(8)))
+                self.record.error_frames.append((t, event[1]))
+        self.record.trace.append((t, x, u))
+        self.record.valve_states.append(self._dsm.state.name)
+        self.state = self.plant.step(self.state, u, t, self.period_s, self.substeps)
+        self._syncs += 1
+        self.record.syncs = self._syncs
+
+    # -- faults ------------------------------------------------------------------------
+
+    def add_fault(self, fault: str | FaultSpec) -> None:
+        """Schedules a fault given as a spec string (``parse_fault``) or a FaultSpec; ``self.faults`` has the
+        same as methods (``drop_heartbeat``, ``freeze``, ``implausible``, ``valve_fault``, …)."""
+        self.faults.add(fault)
+
+    def _send_garbage(self, count: int, seed: int) -> None:
+        for msg, info in garbage_frames(self.can_map, count, seed):
+            self._send(msg)
+            self.record.garbage.append({"t_s": self.t_s, **info})
