@@ -64,9 +64,16 @@ if(EHSERVO_BUILD_RT)
   add_executable(ehservo-rt apps/ehservo_rt.cpp)
   target_link_libraries(ehservo-rt PRIVATE ehservo::config)
   target_compile_options(ehservo-rt PRIVATE -Wall -Wextra)
+  # Hardened as Debian builds its binaries; -z now also resolves every
+  # symbol at start-up, so no lazy binding happens inside the loop.
+  target_compile_definitions(ehservo-rt PRIVATE _FORTIFY_SOURCE=2)
+  target_compile_options(ehservo-rt PRIVATE -fstack-protector-strong)
+  target_link_options(ehservo-rt PRIVATE -Wl,-z,relro -Wl,-z,now)
   if(DEFINED SKBUILD_SCRIPTS_DIR)
     # pip install . puts ehservo-rt on the environment's PATH next to ehservo.
     install(TARGETS ehservo-rt DESTINATION ${SKBUILD_SCRIPTS_DIR})
+  else()
+    add_subdirectory(packaging)  # the Debian package (make deb)
   endif()
 endif()
 

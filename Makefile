@@ -1,10 +1,14 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-fuzz test-python vm-prepare bench setup
+.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz test-python vm-prepare bench setup setup-system deb
 
 OUT ?= out
 
 setup:
 	bash scripts/setup.sh
+
+# The system packages alone (apt), for targets that need no virtual environment.
+setup-system:
+	bash scripts/setup.sh --system-only
 
 # The main job: the paper's Cases 1-3 (tables, JSON, CSV, figures) and the
 # studies beyond the paper, all in $(OUT)/.
@@ -12,8 +16,10 @@ reproduce: setup
 	.venv/bin/ehservo reproduce --case all --out $(OUT)
 	.venv/bin/ehservo study --out $(OUT)
 
-# Every test: the C++ unit tests under ctest, the bounded fuzz run, then the Python suite.
-test: setup vm-prepare test-cpp test-fuzz test-python
+# Every test: the C++ unit tests under ctest (natively and, cross-built, for
+# arm64 under qemu-aarch64), the bounded fuzz run, then the Python suite
+# (which builds and checks the Debian packages too).
+test: setup vm-prepare test-cpp test-cpp-arm64 test-fuzz test-python
 
 # The CAN tests run in a QEMU VM with Debian's kernel (this kernel has no CAN):
 # qemu, the kernel and the initramfs, fetched and built once into ~/.cache.
@@ -24,6 +30,29 @@ test-cpp:
 	cmake -S . -B build/cpp -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON >/dev/null
 	cmake --build build/cpp
 	ctest --test-dir build/cpp --output-on-failure
+
+# The same unit tests built for arm64 with Debian's cross toolchain, run by
+# ctest through qemu-aarch64 (CMAKE_CROSSCOMPILING_EMULATOR): a
+# wrong-architecture assumption fails here.
+test-cpp-arm64:
+	cmake -S . -B build/arm64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON \
+	  --toolchain packaging/aarch64-linux-gnu.cmake >/dev/null
+	cmake --build build/arm64
+	ctest --test-dir build/arm64 --output-on-failure
+
+# The Debian packages of ehservo-rt, amd64 and arm64, into build/deb/, each
+# checked by lintian (no errors). Install one with dpkg -i.
+deb: setup-system
+	cmake -S . -B build/deb-amd64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=OFF >/dev/null
+	cmake --build build/deb-amd64
+	cmake -S . -B build/deb-arm64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=OFF \
+	  --toolchain packaging/aarch64-linux-gnu.cmake >/dev/null
+	cmake --build build/deb-arm64
+	rm -rf build/deb && mkdir -p build/deb
+	for arch in amd64 arm64; do (cd build/deb-$$arch && cpack -G DEB -B $(CURDIR)/build/deb >/dev/null) || exit 1; done
+	rm -rf build/deb/_CPack_Packages
+	lintian --fail-on error build/deb/*.deb
+	@ls build/deb/*.deb
 
 # libFuzzer on the controller node's frame handling, bounded and seeded: the
 # corpus in cpp/fuzz/corpus is the seed, new inputs go to build/fuzz/corpus.

@@ -1,0 +1,123 @@
+"""The Debian packages of ehservo-rt (``make deb``): one per architecture, each with the executable of its
+architecture, the rig files, the example rig as conffiles, the systemd unit; lintian without errors; the
+packaged executable runs (arm64 under qemu-aarch64) and validates the example rig it ships."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DEB_DIR = ROOT / "build" / "deb"
+VERSION = importlib.metadata.version("ehservo")
+ELF_MACHINE = {"amd64": 0x3E, "arm64": 0xB7}  # e_machine: EM_X86_64, EM_AARCH64
+RUN = {"amd64": [], "arm64": ["qemu-aarch64", "-L", "/usr/aarch64-linux-gnu"]}
+
+
+@pytest.fixture(scope="module")
+def packages() -> dict[str, Path]:
+    """make deb (incremental), then the packages it wrote, by architecture."""
+    build = subprocess.run(["make", "-C", str(ROOT), "deb"], capture_output=True, text=True, timeout=1200)
+    assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
+    debs = {p.name.rsplit("_", 1)[1].removesuffix(".deb"): p for p in DEB_DIR.glob("ehservo-rt_*.deb")}
+    assert set(debs) == {"amd64", "arm64"}, sorted(DEB_DIR.iterdir())
+    return debs
+
+
+@pytest.fixture(scope="module")
+def unpacked(packages, tmp_path_factory) -> dict[str, Path]:
+    out = {}
+    for arch, deb in packages.items():
+        root = tmp_path_factory.mktemp(arch)
+        subprocess.run(["dpkg-deb", "-x", str(deb), str(root)], check=True)
+        out[arch] = root
+    return out
+
+
+def _field(deb: Path, name: str) -> str:
+    return subprocess.run(["dpkg-deb", "-f", str(deb), name], capture_output=True, text=True, check=True).stdout.strip()
+
+
+@pytest.mark.parametrize("arch", ["amd64", "arm64"])
+def test_each_package_holds_the_executable_of_its_architecture(packages, unpacked, arch):
+    deb = packages[arch]
+    assert deb.name == f"ehservo-rt_{VERSION}_{arch}.deb"
+    assert _field(deb, "Package") == "ehservo-rt"
+    assert _field(deb, "Architecture") == arch
+    assert _field(deb, "Version") == VERSION
+    exe = unpacked[arch] / "usr" / "bin" / "ehservo-rt"
+    header = exe.read_bytes()[:20]
+    assert header[:4] == b"\x7fELF"
+    assert int.from_bytes(header[18:20], "little") == ELF_MACHINE[arch]
+
+
+@pytest.mark.parametrize("arch", ["amd64", "arm64"])
+def test_each_package_ships_the_rig_files_the_example_and_the_unit(packages, unpacked, arch):
+    root = unpacked[arch]
+    shipped = {p.name for p in (root / "usr/share/ehservo/rig").iterdir()}
+    source = {p.name for p in (ROOT / "firmware_config/rig").iterdir() if p.suffix in (".toml", ".eds")}
+    assert shipped == source
+    assert (root / "etc/ehservo/rig.toml").read_text() == (ROOT / "firmware_config/rig/rig.toml").read_text()
+    assert (root / "etc/ehservo/scenario.toml").is_file()
+    assert (root / "lib/systemd/system/ehservo-rt@.service").read_text() == \
+        (ROOT / "packaging/ehservo-rt@.service").read_text()
+    assert (root / "usr/share/doc/ehservo-rt/copyright").is_file()
+    assert (root / "usr/share/man/man1/ehservo-rt.1.gz").is_file()
+    conffiles = subprocess.run(["dpkg-deb", "--info", str(packages[arch]), "conffiles"], capture_output=True,
+                               text=True, check=True).stdout.split()
+    assert conffiles == ["/etc/ehservo/rig.toml", "/etc/ehservo/scenario.toml"]
+
+
+@pytest.mark.parametrize("arch", ["amd64", "arm64"])
+def test_lintian_reports_no_errors(packages, arch):
+    run = subprocess.run(["lintian", "--fail-on", "error", str(packages[arch])], capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert not re.search(r"^E: ", run.stdout, re.MULTILINE), run.stdout
+
+
+@pytest.mark.parametrize("arch", ["amd64", "arm64"])
+def test_the_packaged_executable_runs_and_validates_the_example_rig(unpacked, arch):
+    exe = unpacked[arch] / "usr/bin/ehservo-rt"
+    version = subprocess.run([*RUN[arch], str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    assert version.stdout == f"ehservo-rt {VERSION}\n"
+    rig = unpacked[arch] / "etc/ehservo/rig.toml"
+    check = subprocess.run([*RUN[arch], str(exe), "--check-config", str(rig)], capture_output=True, text=True,
+                           timeout=60)
+    assert check.returncode == 0, check.stderr
+    assert "is valid: rig rig, controller C1 (PPNARC) at 1000 us, CAN interface can0" in check.stdout
+
+
+def test_the_declared_dependencies_are_what_dpkg_shlibdeps_finds(packages, unpacked, tmp_path):
+    # The arm64 binary cannot be read by dpkg-shlibdeps here, so the Depends line is written out
+    # (packaging/CMakeLists.txt); the amd64 binary, built from the same sources by the same
+    # toolchain, holds it to the truth.
+    (tmp_path / "debian").mkdir()
+    (tmp_path / "debian" / "control").write_text("Source: ehservo\n\nPackage: ehservo-rt\nArchitecture: any\n")
+    run = subprocess.run(["dpkg-shlibdeps", "-O", "-e", str(unpacked["amd64"] / "usr/bin/ehservo-rt")],
+                         capture_output=True, text=True, cwd=tmp_path, check=True)
+    found = run.stdout.strip().removeprefix("shlibs:Depends=")
+    for arch in ("amd64", "arm64"):
+        assert _field(packages[arch], "Depends") == found
+
+
+def test_the_unit_runs_the_instance_rig_file_and_never_restarts(unpacked, tmp_path):
+    unit = (unpacked["amd64"] / "lib/systemd/system/ehservo-rt@.service").read_text()
+    settings = dict(re.findall(r"^(\w+)=(.*)$", unit, re.MULTILINE))
+    assert settings["ExecStartPre"] == "/usr/bin/ehservo-rt --check-config /etc/ehservo/%i.toml"
+    assert settings["ExecStart"].startswith("/usr/bin/ehservo-rt --config /etc/ehservo/%i.toml --duration inf")
+    assert settings["Restart"] == "no"
+    assert settings["KillSignal"] == "SIGTERM"
+    assert settings["LimitMEMLOCK"] == "infinity"
+    assert settings["LimitRTPRIO"] == re.search(r"--priority (\d+)", settings["ExecStart"])[1]
+    assert "#CPUAffinity=" in unit
+    # systemd itself reads it, with the packaged executable in place of /usr/bin/ehservo-rt.
+    exe = unpacked["amd64"] / "usr/bin/ehservo-rt"
+    (tmp_path / "ehservo-rt@.service").write_text(unit.replace("/usr/bin/ehservo-rt", str(exe)))
+    verify = subprocess.run([shutil.which("systemd-analyze") or "systemd-analyze", "verify", "--man=no",
+                             str(tmp_path / "ehservo-rt@rig.service")], capture_output=True, text=True)
+    assert verify.returncode == 0 and not verify.stderr.strip(), verify.stderr
