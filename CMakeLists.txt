@@ -33,11 +33,12 @@ endfunction()
 # reads libm's errno (results are checked with isfinite), and without it
 # sqrt is one instruction. Same bits, a Case 2 run 4 % faster.
 #
-# And the arithmetic is what the source writes: GCC fuses a·b − c·d into an
+# And our arithmetic is what the source writes: GCC fuses a·b − c·d into an
 # FMA wherever the target has one (aarch64, x86 with -march=native), which
-# changes results in the last bits and breaks a balanced cylinder's exact
-# rest (the arm64 unit tests caught this). Without fusion a run is the same
-# sequence of IEEE operations on every architecture.
+# changes results in the last bits and broke a balanced cylinder's exact
+# rest (the arm64 unit tests caught this). Without fusion our own code is the
+# same IEEE operations on every architecture; libm's sin, exp, tanh may still
+# differ in the last bit between them.
 if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   add_compile_options(-fno-math-errno -ffp-contract=off)
 endif()

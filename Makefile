@@ -40,9 +40,10 @@ test-cpp-arm64:
 	cmake --build build/arm64
 	ctest --test-dir build/arm64 --output-on-failure
 
-# The Debian packages of ehservo-rt, amd64 and arm64, into build/deb/, each
-# checked by lintian (no errors). Install one with dpkg -i.
+# The Debian packages of ehservo-rt, amd64 (native) and arm64 (cross-built),
+# into build/deb/, each checked by lintian (no errors). Install with dpkg -i.
 deb: setup-system
+	@[ "$$(dpkg --print-architecture)" = amd64 ] || { echo "make deb: builds on an amd64 machine (arm64 by cross-compiling)"; exit 2; }
 	cmake -S . -B build/deb-amd64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=OFF >/dev/null
 	cmake --build build/deb-amd64
 	cmake -S . -B build/deb-arm64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=OFF \

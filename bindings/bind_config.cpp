@@ -35,7 +35,7 @@ namespace {
 py::dict to_dict(const CaseConfig& c) {
   CaseConfig copy = c;  // visit() takes non-const references
   DictWriter w;
-  w.out["schema_version"] = kSchemaVersion;
+  w.out["schema_version"] = kScenarioSchemaVersion;
   copy.visit(w);
   py::dict controllers;
   for (ControllerSpec& spec : copy.controllers) {

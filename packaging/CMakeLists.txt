@@ -5,7 +5,8 @@
 #   /usr/bin/ehservo-rt
 #   /usr/share/ehservo/rig/            the shipped rig files and the devices' EDS
 #   /etc/ehservo/rig.toml, scenario.toml   the example rig (conffiles)
-#   /lib/systemd/system/ehservo-rt@.service
+#   /lib/systemd/system/ehservo-rt@.service (runs as the system user ehservo, made by postinst)
+#   /lib/udev/rules.d/60-ehservo-rt.rules  the group ehservo may hold the CPU latency request
 #   /usr/share/man/man1/ehservo-rt.1.gz, /usr/share/doc/ehservo-rt/
 
 set(EHSERVO_PACKAGE_MAINTAINER "The ehservo developers <ehservo@example.org>"
@@ -18,6 +19,7 @@ install(FILES ${EHSERVO_RIG_FILES} DESTINATION share/ehservo/rig)
 install(FILES "${PROJECT_SOURCE_DIR}/firmware_config/rig/rig.toml" "${PROJECT_SOURCE_DIR}/firmware_config/rig/scenario.toml"
         DESTINATION /etc/ehservo)
 install(FILES ehservo-rt@.service DESTINATION /lib/systemd/system)
+install(FILES 60-ehservo-rt.rules DESTINATION /lib/udev/rules.d)
 
 # The changelog and the man page, compressed as Debian wants (gzip -9n: no
 # name, no time stamp). The changelog's date is the source's last commit, so
@@ -80,11 +82,13 @@ set(CPACK_DEBIAN_PACKAGE_PRIORITY optional)
 set(CPACK_DEBIAN_FILE_NAME DEB-DEFAULT)
 # The libraries ehservo-rt links (libc, libstdc++, libgcc_s), at the versions
 # of Debian 12's toolchain that built it. dpkg-shlibdeps would compute them,
-# but it cannot read a cross-built binary; tests/test_packages.py checks this
-# line against dpkg-shlibdeps on the amd64 package.
-set(CPACK_DEBIAN_PACKAGE_DEPENDS "libc6 (>= 2.34), libgcc-s1 (>= 3.0), libstdc++6 (>= 11)")
-set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA conffiles postinst postrm)
+# but it cannot read a cross-built binary.
+# tests/test_packages.py checks this line against dpkg-shlibdeps on the amd64
+# package and against the symbol versions the arm64 binary needs. adduser:
+# postinst makes the system user.
+set(EHSERVO_SHLIB_DEPENDS "libc6 (>= 2.34), libgcc-s1 (>= 3.0), libstdc++6 (>= 11)")
+set(CPACK_DEBIAN_PACKAGE_DEPENDS "${EHSERVO_SHLIB_DEPENDS}, adduser")
+set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA conffiles postinst prerm postrm)
 list(TRANSFORM CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA PREPEND "${CMAKE_CURRENT_SOURCE_DIR}/")
 set(CPACK_DEBIAN_PACKAGE_CONTROL_STRICT_PERMISSION ON)
-set(CPACK_PACKAGE_DIRECTORY "${PROJECT_BINARY_DIR}/packages")
 include(CPack)

@@ -2,8 +2,10 @@
 # (crossbuild-essential-arm64):
 #   cmake -S . -B build/arm64 --toolchain packaging/aarch64-linux-gnu.cmake
 # Eigen, toml++ and doctest are header-only: the build machine's copies serve
-# any target (CMakeLists.txt links their folders into the build tree, so the
-# cross compiler never sees the build machine's /usr/include). Tests run under
+# any target. Eigen's own folder (/usr/include/eigen3) is used as it is;
+# toml++ and doctest sit in /usr/include itself, so CMakeLists.txt links
+# their folders into the build tree: the cross compiler never sees the build
+# machine's /usr/include. Tests run under
 # Debian's qemu-user (qemu-aarch64) against the cross toolchain's libraries.
 set(CMAKE_SYSTEM_NAME Linux)
 set(CMAKE_SYSTEM_PROCESSOR aarch64)

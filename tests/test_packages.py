@@ -66,6 +66,8 @@ def test_each_package_ships_the_rig_files_the_example_and_the_unit(packages, unp
     assert (root / "etc/ehservo/scenario.toml").is_file()
     assert (root / "lib/systemd/system/ehservo-rt@.service").read_text() == \
         (ROOT / "packaging/ehservo-rt@.service").read_text()
+    assert (root / "lib/udev/rules.d/60-ehservo-rt.rules").read_text() == \
+        (ROOT / "packaging/60-ehservo-rt.rules").read_text()
     assert (root / "usr/share/doc/ehservo-rt/copyright").is_file()
     assert (root / "usr/share/man/man1/ehservo-rt.1.gz").is_file()
     conffiles = subprocess.run(["dpkg-deb", "--info", str(packages[arch]), "conffiles"], capture_output=True,
@@ -77,7 +79,6 @@ def test_each_package_ships_the_rig_files_the_example_and_the_unit(packages, unp
 def test_lintian_reports_no_errors(packages, arch):
     run = subprocess.run(["lintian", "--fail-on", "error", str(packages[arch])], capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert not re.search(r"^E: ", run.stdout, re.MULTILINE), run.stdout
 
 
 @pytest.mark.parametrize("arch", ["amd64", "arm64"])
@@ -92,20 +93,45 @@ def test_the_packaged_executable_runs_and_validates_the_example_rig(unpacked, ar
     assert "is valid: rig rig, controller C1 (PPNARC) at 1000 us, CAN interface can0" in check.stdout
 
 
-def test_the_declared_dependencies_are_what_dpkg_shlibdeps_finds(packages, unpacked, tmp_path):
-    # The arm64 binary cannot be read by dpkg-shlibdeps here, so the Depends line is written out
-    # (packaging/CMakeLists.txt); the amd64 binary, built from the same sources by the same
-    # toolchain, holds it to the truth.
+def _declared_minimums(deb: Path) -> dict[str, str]:
+    """{package: minimum version} of the Depends line (adduser, for postinst, has none)."""
+    return dict(re.findall(r"([a-z0-9+.-]+) \(>= ([^)]+)\)", _field(deb, "Depends")))
+
+
+def test_the_amd64_dependencies_are_what_dpkg_shlibdeps_finds(packages, unpacked, tmp_path):
     (tmp_path / "debian").mkdir()
     (tmp_path / "debian" / "control").write_text("Source: ehservo\n\nPackage: ehservo-rt\nArchitecture: any\n")
     run = subprocess.run(["dpkg-shlibdeps", "-O", "-e", str(unpacked["amd64"] / "usr/bin/ehservo-rt")],
                          capture_output=True, text=True, cwd=tmp_path, check=True)
     found = run.stdout.strip().removeprefix("shlibs:Depends=")
-    for arch in ("amd64", "arm64"):
-        assert _field(packages[arch], "Depends") == found
+    assert _field(packages["amd64"], "Depends") == f"{found}, adduser"
 
 
-def test_the_unit_runs_the_instance_rig_file_and_never_restarts(unpacked, tmp_path):
+# The newest symbol version each Debian 12 library package provides, by the minimum the Depends line
+# names: libstdc++6 11 is GCC 11 (GLIBCXX_3.4.29, CXXABI_1.3.13), 12 is GCC 12.
+LIBSTDCXX_PROVIDES = {"11": {"GLIBCXX": (3, 4, 29), "CXXABI": (1, 3, 13)},
+                      "12": {"GLIBCXX": (3, 4, 30), "CXXABI": (1, 3, 13)}}
+
+
+def test_the_arm64_dependencies_cover_the_symbol_versions_its_binary_needs(packages, unpacked):
+    # dpkg-shlibdeps cannot read the cross-built binary; its version needs (readelf -V) must lie within
+    # what the declared minimum of each library provides.
+    out = subprocess.run(["readelf", "-V", "--wide", str(unpacked["arm64"] / "usr/bin/ehservo-rt")],
+                         capture_output=True, text=True, check=True).stdout
+    needs: dict[str, tuple] = {}
+    for name, version in re.findall(r"Name: ([A-Z]+)_([0-9.]+)", out):
+        v = tuple(int(x) for x in version.split("."))
+        needs[name] = max(needs.get(name, v), v)
+    assert {"GLIBC", "GLIBCXX", "GCC"} <= set(needs), out
+    declared = _declared_minimums(packages["arm64"])
+    assert needs["GLIBC"] <= tuple(int(x) for x in declared["libc6"].split("."))
+    assert needs["GCC"] <= tuple(int(x) for x in declared["libgcc-s1"].split("."))
+    provides = LIBSTDCXX_PROVIDES[declared["libstdc++6"]]
+    assert needs["GLIBCXX"] <= provides["GLIBCXX"] and needs.get("CXXABI", (0,)) <= provides["CXXABI"]
+    assert _field(packages["arm64"], "Depends") == _field(packages["amd64"], "Depends")
+
+
+def test_the_unit_runs_the_instance_rig_file_unprivileged_and_never_restarts(unpacked, tmp_path):
     unit = (unpacked["amd64"] / "lib/systemd/system/ehservo-rt@.service").read_text()
     settings = dict(re.findall(r"^(\w+)=(.*)$", unit, re.MULTILINE))
     assert settings["ExecStartPre"] == "/usr/bin/ehservo-rt --check-config /etc/ehservo/%i.toml"
@@ -114,7 +140,12 @@ def test_the_unit_runs_the_instance_rig_file_and_never_restarts(unpacked, tmp_pa
     assert settings["KillSignal"] == "SIGTERM"
     assert settings["LimitMEMLOCK"] == "infinity"
     assert settings["LimitRTPRIO"] == re.search(r"--priority (\d+)", settings["ExecStart"])[1]
-    assert "#CPUAffinity=" in unit
+    assert (settings["User"], settings["Group"]) == ("ehservo", "ehservo")
+    assert settings["CapabilityBoundingSet"] == "" and settings["AmbientCapabilities"] == ""
+    # the user the unit names is the one postinst makes, and the group the udev rule grants
+    postinst = (ROOT / "packaging/postinst").read_text()
+    assert "adduser --quiet --system --group --no-create-home --home /nonexistent ehservo" in postinst
+    assert 'GROUP="ehservo"' in (ROOT / "packaging/60-ehservo-rt.rules").read_text()
     # systemd itself reads it, with the packaged executable in place of /usr/bin/ehservo-rt.
     exe = unpacked["amd64"] / "usr/bin/ehservo-rt"
     (tmp_path / "ehservo-rt@.service").write_text(unit.replace("/usr/bin/ehservo-rt", str(exe)))

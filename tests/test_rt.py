@@ -75,10 +75,15 @@ def test_one_version_everywhere():
     assert cli.stdout == f"ehservo {version}\n"
 
 
-def test_check_config_validates_without_touching_the_bus():
-    run = rt("--check-config", RIG)
+def test_check_config_validates_without_touching_the_bus(tmp_path):
+    # An interface that exists nowhere: opening it would fail (no such interface, or no CAN at all).
+    rig = tmp_path / "rig.toml"
+    rig.write_text(RIG.read_text().replace('can_interface = "can0"', 'can_interface = "nosuch0"')
+                   .replace('scenario = "scenario.toml"', f'scenario = "{RIG.parent / "scenario.toml"}"'))
+    run = rt("--check-config", rig)
     assert run.returncode == 0, run.stderr
-    assert f"{RIG} is valid: rig rig, controller C1 (PPNARC) at 1000 us, CAN interface can0" in run.stdout
+    assert f"{rig} is valid: rig rig, controller C1 (PPNARC) at 1000 us, CAN interface nosuch0" in run.stdout
+    assert run.stderr == ""
 
 
 def test_check_config_lists_every_problem(tmp_path):
@@ -90,6 +95,23 @@ def test_check_config_lists_every_problem(tmp_path):
     assert "2 problems in the configuration" in run.stderr
     assert '"can/0" is not a network interface name' in run.stderr
     assert "missing.toml: (file): cannot be opened" in run.stderr
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (('scenario = "ABSOLUTE"', 'scenario = ""'), "scenario: must name the scenario file"),
+        (("schema_version = 2", "schema_version = 1"), "schema_version: 1 is not supported; this build reads 2"),
+        (('can_interface = "can0"', ""), "can_interface: missing key"),
+    ],
+)
+def test_check_config_refuses_an_incomplete_rig(tmp_path, edit, message):
+    bad = tmp_path / "rig.toml"
+    text = RIG.read_text().replace('scenario = "scenario.toml"', 'scenario = "ABSOLUTE"')
+    bad.write_text(text.replace(*edit, 1).replace("ABSOLUTE", str(RIG.parent / "scenario.toml")))
+    run = rt("--check-config", bad)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "1 problem in the configuration" in run.stderr and message in run.stderr
 
 
 def test_duration_inf_runs_until_sigterm():

@@ -2,7 +2,8 @@
 #
 # Executables, one concern each:
 #   ehservo_unit_tests      the numerical truth of each real-time header
-#   ehservo_config_tests    the TOML loader and validator (toml++)
+#   ehservo_config_tests    the TOML loader and validator (toml++), and the
+#                           CAN node built from a loaded rig
 #   ehservo_controller_tests  closed loops: the real-time contract (no heap
 #                           use in the step, EIGEN_RUNTIME_NO_MALLOC and a
 #                           counting operator new), determinism, PPRC
@@ -63,7 +64,7 @@ ehservo_add_test(ehservo_unit_tests
   LIBS ehservo::ehservo)
 
 ehservo_add_test(ehservo_config_tests
-  SOURCES test_config.cpp
+  SOURCES test_config.cpp test_controller_node.cpp
   LIBS ehservo::config)
 
 # EIGEN_RUNTIME_NO_MALLOC for the whole executable, so every Eigen
@@ -111,13 +112,18 @@ foreach(sub IN LISTS EHSERVO_SUBSYSTEMS)
   set(stage "${EHSERVO_STAGE_DIR}/${sub}")
   file(MAKE_DIRECTORY "${stage}/ehservo")
   foreach(header IN LISTS EHSERVO_CORE_HEADERS)
-    file(CREATE_LINK "${EHSERVO_INCLUDE_DIR}/${header}" "${stage}/${header}" SYMBOLIC)
+    if(NOT sub STREQUAL "core")  # core's own come with the loop below
+      file(CREATE_LINK "${EHSERVO_INCLUDE_DIR}/${header}" "${stage}/${header}" SYMBOLIC)
+    endif()
   endforeach()
-  foreach(seen IN LISTS sub EHSERVO_MAY_INCLUDE_${sub})
-    if(seen STREQUAL "umbrella")
-      file(CREATE_LINK "${EHSERVO_INCLUDE_DIR}/ehservo/ehservo.hpp" "${stage}/ehservo/ehservo.hpp" SYMBOLIC)
-    elseif(NOT seen STREQUAL "core")
-      file(CREATE_LINK "${EHSERVO_INCLUDE_DIR}/ehservo/${seen}" "${stage}/ehservo/${seen}" SYMBOLIC)
+  # One link per file, never per folder: through a linked folder a relative
+  # include ("../plant/x.hpp") would reach the real tree.
+  foreach(header IN LISTS EHSERVO_HEADERS)
+    ehservo_subsystem_of("${header}" of)
+    if(of IN_LIST sub OR (of IN_LIST EHSERVO_MAY_INCLUDE_${sub} AND NOT of STREQUAL "core"))
+      get_filename_component(dir "${stage}/${header}" DIRECTORY)
+      file(MAKE_DIRECTORY "${dir}")
+      file(CREATE_LINK "${EHSERVO_INCLUDE_DIR}/${header}" "${stage}/${header}" SYMBOLIC)
     endif()
   endforeach()
 
@@ -192,18 +198,19 @@ add_test(NAME include_directions/headers
 # The check of the check: a tree with one header per forbidden direction the
 # architecture names (control reaching plant, CAN, sim or config; the plant
 # reaching a controller; the node reaching the loader or the simulator;
-# toml++ outside config), and one allowed header, which must not be flagged.
+# toml++ outside config; a relative include around the directions), and one
+# allowed header, which must not be flagged.
 set(planted "${CMAKE_CURRENT_BINARY_DIR}/include_directions_planted")
 file(REMOVE_RECURSE "${planted}")
 set(EHSERVO_PLANTED "")
 foreach(edge IN ITEMS "control:plant/asymmetric_cylinder.hpp" "control:can/canopen.hpp" "control:sim/simulator.hpp"
                       "control:config/rig_file.hpp" "plant:control/ppnarc.hpp" "can:config/rig_file.hpp"
-                      "can:sim/scenario.hpp" "sim:<toml++/toml.h>")
+                      "can:sim/scenario.hpp" "sim:<toml++/toml.h>" "control:\"../plant/disturbance.hpp\"")
   string(REPLACE ":" ";" parts "${edge}")
   list(GET parts 0 from)
   list(GET parts 1 what)
   string(MAKE_C_IDENTIFIER "${what}" id)
-  if(what MATCHES "^<")
+  if(what MATCHES "^[<\"]")
     set(line "#include ${what}")
   else()
     set(line "#include \"ehservo/${what}\"")

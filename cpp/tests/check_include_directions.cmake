@@ -1,6 +1,7 @@
 # Reads every header under INCLUDE_DIR/ehservo and reports each #include that
 # goes against cmake/include_directions.cmake: a subsystem including one it
-# may not see, a folder that is no subsystem, toml++ outside config/.
+# may not see, a relative include, a folder that is no subsystem, toml++
+# outside config/.
 #
 #   cmake -DINCLUDE_DIR=cpp/include -P check_include_directions.cmake
 #     fails listing every violation (file:line, what it includes, what its
@@ -44,6 +45,11 @@ foreach(header IN LISTS headers)
              "${header}:${n}: includes ${CMAKE_MATCH_1} (${to}), but ${from} may include only ${may}")
         list(APPEND violating "${header}")
       endif()
+    elseif(line MATCHES "^[ \t]*#[ \t]*include[ \t]*\"([^\"]+)\"")
+      # Every header of the library is included by its ehservo/... path; a
+      # relative one ("../plant/x.hpp") would step around the directions.
+      list(APPEND violations "${header}:${n}: includes \"${CMAKE_MATCH_1}\": include the library's headers as ehservo/<folder>/<name>")
+      list(APPEND violating "${header}")
     elseif(line MATCHES "^[ \t]*#[ \t]*include[ \t]*[<\"]toml\\+\\+/" AND NOT from IN_LIST EHSERVO_TOML_SUBSYSTEMS)
       list(APPEND violations "${header}:${n}: includes toml++, which only config/ may use")
       list(APPEND violating "${header}")

@@ -1,4 +1,4 @@
-// config.hpp: the scenario loader and validator. Bad files are made by
+// config/scenario_file.hpp: the scenario loader and validator. Bad files are made by
 // editing the text of case1.toml in memory, one violation at a time, then
 // all at once.
 #include "ehservo/config/scenario_file.hpp"
@@ -283,7 +283,7 @@ TEST_CASE("config: schema_version must be the one this build reads") {
               "not supported");
   CHECK_ISSUE(load_edited(replaced(case1_text(), "schema_version = 1", "schema_version = \"1\"")), "schema_version",
               "integer");
-  // 0 is not a version this build reads either (config.hpp uses 0 internally
+  // 0 is not a version this build reads either (the loader uses 0 internally
   // to mean "absent", which must not let an explicit 0 through).
   const LoadResult zero = load_edited(replaced(case1_text(), "schema_version = 1", "schema_version = 0"));
   check_rejected(zero);

@@ -32,12 +32,12 @@ void eigen_assertion_failed(const char* expression, const char* file, int line) 
 #include <string>
 #include <vector>
 
-#include "ehservo/control/arc_eso_nn.hpp"
-#include "ehservo/plant/asymmetric_cylinder.hpp"
 #include "ehservo/config/scenario_file.hpp"
+#include "ehservo/control/arc_eso_nn.hpp"
 #include "ehservo/control/pid.hpp"
-#include "ehservo/plant/position_sensor.hpp"
 #include "ehservo/control/ppnarc.hpp"
+#include "ehservo/plant/asymmetric_cylinder.hpp"
+#include "ehservo/plant/position_sensor.hpp"
 #include "ehservo/sim/simulator.hpp"
 
 using namespace ehservo;

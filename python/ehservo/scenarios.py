@@ -1,6 +1,6 @@
 """Scenario files: where the paper's cases live, and loading with overrides.
 
-The schema and its validation are C++ (``config.hpp``); this module only turns
+The schema and its validation are C++ (``config/scenario_file.hpp``); this module only turns
 Python override values into TOML literals and finds the shipped case files.
 """
 

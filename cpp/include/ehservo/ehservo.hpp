@@ -1,6 +1,6 @@
 // Everything of the real-time library at once: the plant, the controllers,
-// the simulator, the CANopen node and the real-time loop's parts. Each
-// header also compiles on its own. The configuration loaders (config/, on
+// the simulator, the CANopen node and the real-time loop's parts (these two,
+// SocketCAN and the loop, need Linux). Each header also compiles on its own. The configuration loaders (config/, on
 // toml++) are not included: link ehservo::config and include them by name.
 #pragma once
 

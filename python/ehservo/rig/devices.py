@@ -48,7 +48,7 @@ SIGNALS = {
     "pressure_p2": ("pressure",),
 }
 
-PERCENT_FULL_SCALE_COUNTS = 16384  # spool setpoint 0x6300: 16384 = 100 % (cia408_valve.hpp)
+PERCENT_FULL_SCALE_COUNTS = 16384  # spool setpoint 0x6300: 16384 = 100 % (can/cia408_valve.hpp)
 NMT_CODES = {name: code for code, name in NMT_STATES.items()}
 EMCY_VALVE_FAULT = 0x5000  # CiA 301: device hardware
 

@@ -1,4 +1,4 @@
-"""The rig valve's CiA 408 device state machine (the controller's side is cia408_valve.hpp)."""
+"""The rig valve's CiA 408 device state machine (the controller's side is can/cia408_valve.hpp)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import enum
 
 
 class ValveState(enum.Enum):
-    """CiA 408 device states; the value is the status word's low bits (cia408_valve.hpp)."""
+    """CiA 408 device states; the value is the status word's low bits (can/cia408_valve.hpp)."""
 
     NOT_READY = 0x0
     INIT = 0x8

@@ -1,6 +1,6 @@
 // The CANopen network of the rig: node ids, COB-IDs, PDO layouts, scalings,
 // the SYNC period and the fault thresholds. Plain data with one visit() each
-// (loaded and validated by config.hpp, firmware_config/rig/rig.toml).
+// (loaded and validated by config/rig_file.hpp, firmware_config/rig/rig.toml).
 #pragma once
 
 #include <cmath>

@@ -40,6 +40,14 @@ class SocketCanTransport final : public CanTransport {
     ifreq ifr{};
     std::strncpy(ifr.ifr_name, iface.c_str(), IFNAMSIZ - 1);
     if (::ioctl(fd_, SIOCGIFINDEX, &ifr) < 0) return "no CAN interface '" + iface + "': " + std::strerror(errno);
+    // A link that is down accepts the bind and then refuses every frame:
+    // say so now, not as a transport fault in the first period.
+    ifreq flags{};
+    std::strncpy(flags.ifr_name, iface.c_str(), IFNAMSIZ - 1);
+    if (::ioctl(fd_, SIOCGIFFLAGS, &flags) < 0) return "SIOCGIFFLAGS: " + std::string(std::strerror(errno));
+    if (!(flags.ifr_flags & IFF_UP))
+      return "the link is down: bring it up at the rig's bitrate first (ip link set " + iface +
+             " up type can bitrate <bus.bitrate_bit_s>)";
     std::vector<can_filter> filters;
     for (std::uint32_t id : ids) filters.push_back({id, CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG});
     if (::setsockopt(fd_, SOL_CAN_RAW, CAN_RAW_FILTER, filters.data(),

@@ -126,8 +126,6 @@ inline void validate_interface_name(Validator& v, const std::string& k, const st
 
 // Loads a rig file and the scenario it names (path relative to the rig
 // file), and validates both and how they fit together.
-// Loads a rig file and the scenario it names (path relative to the rig
-// file), and validates both and how they fit together.
 inline RigLoadResult load_rig_file(const std::string& path, const ConfigOverrides& scenario_overrides = {}) {
   RigLoadResult out;
   std::optional<std::string> text = read_config_text(path, out.issues);
@@ -136,7 +134,7 @@ inline RigLoadResult load_rig_file(const std::string& path, const ConfigOverride
   RigConfig c;
   c.source = path;
   TomlReader r(*root, "", path, out.issues);
-  check_schema_version(*root, r);
+  check_schema_version(*root, r, kRigSchemaVersion);
   r("name", c.name);
   r("can_interface", c.can_interface);
   r("scenario", c.scenario_file);
@@ -144,8 +142,11 @@ inline RigLoadResult load_rig_file(const std::string& path, const ConfigOverride
   c.can.visit(r);
   r.finish({"schema_version"});
   Validator v(path, out.issues);
-  detail::validate_interface_name(v, "can_interface", c.can_interface);
+  if (const toml::node* n = root->get("can_interface"); n && n->is_string())  // else reported as read
+    detail::validate_interface_name(v, "can_interface", c.can_interface);
   std::optional<Scalar> scenario_period_s;
+  if (const toml::node* n = root->get("scenario"); n && n->is_string() && c.scenario_file.empty())
+    v.fail("scenario", "must name the scenario file (a path relative to this file)");
   if (!c.scenario_file.empty()) {
     const std::size_t slash = path.find_last_of('/');
     const std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);

@@ -189,6 +189,17 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
 }
 
 // Copies `base` and lays `over` on top of it, table by table.
+inline toml::table merged(const toml::table& base, const toml::table& over) {
+  toml::table out = base;
+  for (const auto& [k, node] : over) {
+    if (node.is_table() && out.get(k) && out.get(k)->is_table())
+      out.insert_or_assign(k, merged(*out.get(k)->as_table(), *node.as_table()));
+    else
+      out.insert_or_assign(k, node);
+  }
+  return out;
+}
+
 inline void read_controllers(const toml::table& root, const std::string& file, CaseConfig& c,
                              std::vector<ConfigIssue>& issues) {
   const toml::node* node = root.get("controllers");
@@ -245,7 +256,7 @@ inline LoadResult load_case_text(const std::string& text, const std::string& fil
   CaseConfig c;
   c.source = file;
   TomlReader r(*root, "", file, out.issues);
-  check_schema_version(*root, r);
+  check_schema_version(*root, r, kScenarioSchemaVersion);
   c.visit(r);
   detail::read_controllers(*root, file, c, out.issues);
   r.finish({"schema_version", "controllers"});

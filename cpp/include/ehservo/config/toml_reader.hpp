@@ -31,8 +31,10 @@
 
 namespace ehservo {
 
-// The one schema version of scenario and rig files this build reads.
-inline constexpr std::int64_t kSchemaVersion = 1;
+// The schema versions this build reads. Rig files are at 2: version 2 added
+// can_interface.
+inline constexpr std::int64_t kScenarioSchemaVersion = 1;
+inline constexpr std::int64_t kRigSchemaVersion = 2;
 
 struct ConfigIssue {
   std::string file;
@@ -253,20 +255,6 @@ inline bool apply_override(toml::table& root, const std::string& dotted, const t
   }
 }
 
-
-// Copies `base` and lays `over` on top of it, table by table.
-inline toml::table merged(const toml::table& base, const toml::table& over) {
-  toml::table out = base;
-  for (const auto& [k, node] : over) {
-    if (node.is_table() && out.get(k) && out.get(k)->is_table())
-      out.insert_or_assign(k, merged(*out.get(k)->as_table(), *node.as_table()));
-    else
-      out.insert_or_assign(k, node);
-  }
-  return out;
-}
-
-
 }  // namespace detail
 
 // The text of the file at `path`, or an issue saying it cannot be opened.
@@ -314,12 +302,12 @@ inline void apply_overrides(toml::table& root, const ConfigOverrides& overrides,
 }
 
 // The file's schema_version must be the one this build reads.
-inline void check_schema_version(const toml::table& root, TomlReader& r) {
+inline void check_schema_version(const toml::table& root, TomlReader& r, std::int64_t supported) {
   if (const toml::node* v = root.get("schema_version"); !v || !v->is_integer())
     r.error("schema_version", v ? "expected an integer" : "missing key");
-  else if (v->as_integer()->get() != kSchemaVersion)
+  else if (v->as_integer()->get() != supported)
     r.error("schema_version", std::to_string(v->as_integer()->get()) + " is not supported; this build reads " +
-                                  std::to_string(kSchemaVersion));
+                                  std::to_string(supported));
 }
 
 }  // namespace ehservo

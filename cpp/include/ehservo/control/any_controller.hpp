@@ -5,6 +5,7 @@
 // (visit()), so each closed loop is a concrete, inlined one.
 #pragma once
 
+#include <type_traits>
 #include <utility>
 #include <variant>
 

@@ -1,6 +1,6 @@
 // Constant parameters of the simulated valve-controlled asymmetric cylinder:
 // the physics of eqs. (1)-(3) and the options a real rig adds. Plain data,
-// validated once at load (config.hpp); the plant reads them, never writes.
+// validated once at load (config/scenario_file.hpp); the plant reads them, never writes.
 #pragma once
 
 #include <cstdint>

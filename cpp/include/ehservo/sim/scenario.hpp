@@ -6,6 +6,7 @@
 // parses. Setup allocates (the trace); the run itself does not.
 #pragma once
 
+#include <cstdint>
 #include <string>
 #include <variant>
 #include <vector>

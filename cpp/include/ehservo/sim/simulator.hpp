@@ -15,11 +15,11 @@
 #include <cmath>
 #include <cstdint>
 
-#include "ehservo/plant/asymmetric_cylinder.hpp"
 #include "ehservo/control/controller_diagnostics.hpp"
 #include "ehservo/control/cylinder_model.hpp"
-#include "ehservo/plant/position_sensor.hpp"
 #include "ehservo/control/reference_trajectory.hpp"
+#include "ehservo/plant/asymmetric_cylinder.hpp"
+#include "ehservo/plant/position_sensor.hpp"
 
 namespace ehservo {
 
