@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz test-python vm-prepare bench setup setup-system deb
+.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz fuzz-long test-python vm-prepare bench setup setup-system deb
 
 OUT ?= out
 
@@ -65,6 +65,16 @@ test-fuzz:
 	build/fuzz/fuzz_controller_node -runs=200000 -seed=1 -print_final_stats=1 build/fuzz/corpus cpp/fuzz/corpus \
 	  > build/fuzz/fuzz.log 2>&1 || { tail -60 build/fuzz/fuzz.log; exit 1; }
 	tail -7 build/fuzz/fuzz.log
+
+# The same fuzzer for 10^7 executions (about 5 minutes here), for the record.
+fuzz-long:
+	CC=clang CXX=clang++ cmake -S . -B build/fuzz -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo \
+	  -DEHSERVO_BUILD_TESTS=OFF -DEHSERVO_BUILD_RT=OFF -DEHSERVO_BUILD_FUZZ=ON >/dev/null
+	cmake --build build/fuzz
+	rm -rf build/fuzz/corpus-long && mkdir -p build/fuzz/corpus-long
+	build/fuzz/fuzz_controller_node -runs=10000000 -seed=1 -print_final_stats=1 build/fuzz/corpus-long cpp/fuzz/corpus \
+	  > build/fuzz/fuzz-long.log 2>&1 || { tail -60 build/fuzz/fuzz-long.log; exit 1; }
+	tail -7 build/fuzz/fuzz-long.log
 
 # The benchmarks: bench/results.json and bench/results.md (about 5 minutes).
 bench: setup

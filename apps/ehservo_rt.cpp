@@ -137,7 +137,7 @@ Options parse(int argc, char** argv) {
 struct TelemetryRow {
   double t, t_run, x1d, x1, x2, p1, p2, u, e, rho, z1, z2, z3, latency_us;
   int phase, valve;
-  std::uint32_t faults;
+  std::uint64_t faults;
 };
 
 const char* phase_name(ehservo::NodePhase p) {
@@ -156,9 +156,10 @@ bool write_telemetry(const std::string& path, const std::vector<TelemetryRow>& r
   std::fprintf(f, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,e_m,rho_m,z1,z2,z3,latency_us\n");
   for (std::size_t i = 0; i < n; ++i) {
     const TelemetryRow& r = rows[i];
-    std::fprintf(f, "%.6f,%.6f,%s,%s,%u,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t, r.t_run,
+    std::fprintf(f, "%.6f,%.6f,%s,%s,%llu,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t, r.t_run,
                  phase_name(static_cast<ehservo::NodePhase>(r.phase)),
-                 ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)), r.faults, r.x1d, r.x1, r.x2,
+                 ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)),
+                 static_cast<unsigned long long>(r.faults), r.x1d, r.x1, r.x2,
                  r.p1, r.p2, r.u, r.e, r.rho, r.z1, r.z2, r.z3, r.latency_us);
   }
   const bool ok = std::fclose(f) == 0;
@@ -221,6 +222,7 @@ int main(int argc, char** argv) {
                                   &rig.can.pressure_p2.device}) {
       ids.push_back(static_cast<std::uint32_t>(d->tpdo_cob_id));
       ids.push_back(canopen::heartbeat_cob_id(static_cast<std::uint8_t>(d->node_id)));
+      ids.push_back(canopen::emcy_cob_id(static_cast<std::uint8_t>(d->node_id)));  // the devices' own EMCYs
     }
     const std::string err = bus->open(interface, ids);
     if (!err.empty()) {
@@ -286,7 +288,10 @@ int main(int argc, char** argv) {
         ++reads;
       }
       read_limit_hits += reads == kMaxReadsPerPeriod;
-      if (st == TransportStatus::kError) ++bus_errors;
+      if (st == TransportStatus::kError) {
+        ++bus_errors;
+        node->read_failed();  // read_error_limit of them in a row latch a fault
+      }
       out.clear();
       node->tick(t, out);
       for (const CanFrame& frame : out) {
@@ -294,7 +299,7 @@ int main(int argc, char** argv) {
         if (w == TransportStatus::kOk) continue;
         tx_busy += w == TransportStatus::kBusy;
         bus_errors += w == TransportStatus::kError;
-        node->transport_failed();  // a lost valve command is a fault, not a statistic
+        node->write_failed();  // a lost valve command is a fault, not a statistic
       }
       const NodeSample& s = node->sample();
       const ControllerDiagnostics& d = node->diagnostics();
@@ -358,17 +363,20 @@ int main(int argc, char** argv) {
   print_latency(*histogram, clock, period_s * 1e6);
   if (node) {
     const NodeCounters& c = node->counters();
+    using ull = unsigned long long;
     std::printf("node: phase %s; received %llu, sent %llu, dropped %llu, tx busy %llu, read limit hit %llu, "
-                "malformed %llu, unknown %llu, error frames %llu, transport errors %llu, EMCY %llu, faults %llu\n",
-                phase_name(node->phase()), static_cast<unsigned long long>(c.received),
-                static_cast<unsigned long long>(c.sent), static_cast<unsigned long long>(c.dropped),
-                static_cast<unsigned long long>(tx_busy), static_cast<unsigned long long>(read_limit_hits),
-                static_cast<unsigned long long>(c.malformed),
-                static_cast<unsigned long long>(c.unknown), static_cast<unsigned long long>(c.error_frames),
-                static_cast<unsigned long long>(bus_errors), static_cast<unsigned long long>(c.emcy_sent),
-                static_cast<unsigned long long>(c.faults));
-    for (int i = 0; i < kNodeFaultCount; ++i)
-      if (node->faults() & (1u << i)) std::printf("fault latched: %s\n", kNodeFaultNames[i]);
+                "malformed %llu, unknown %llu, error frames %llu (bus errors %llu), discarded %llu, device EMCY "
+                "%llu, transport errors %llu, EMCY %llu, faults %llu\n",
+                phase_name(node->phase()), ull(c.received), ull(c.sent), ull(c.dropped), ull(tx_busy),
+                ull(read_limit_hits), ull(c.malformed), ull(c.unknown), ull(c.error_frames), ull(c.bus_errors),
+                ull(c.discarded), ull(c.device_emcy), ull(bus_errors), ull(c.emcy_sent), ull(c.faults));
+    for (int i = 0; i < kNodeFaultCount; ++i) {
+      if (!(node->faults() & fault_bit(i))) continue;
+      std::printf("fault latched: %s (EMCY 0x%04X)", kNodeFaults[i].name, kNodeFaults[i].emcy_code);
+      if (i >= kFaultDeviceEmcy && i < kFaultDeviceEmcy + kNodeDeviceCount)
+        std::printf(": the device sent EMCY 0x%04X", c.device_emcy_code[i - kFaultDeviceEmcy]);
+      std::printf("\n");
+    }
   }
   if (logging) {
     if (!write_telemetry(opt.log, telemetry, k)) {

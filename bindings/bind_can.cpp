@@ -65,7 +65,7 @@ void bind_can(py::module_& m) {
 
   m.attr("NODE_FAULTS") = [] {
     py::list names;
-    for (const char* n : kNodeFaultNames) names.append(n);
+    for (const NodeFaultInfo& f : kNodeFaults) names.append(f.name);
     return py::tuple(names);
   }();
 
@@ -73,7 +73,8 @@ void bind_can(py::module_& m) {
   py::class_<ControllerNode>(m, "ControllerNode",
                              "The controller as a CANopen NMT master and SYNC producer (can/controller_node.hpp).")
       .def(py::init(&make_controller_node), py::arg("rig"))
-      .def("start", &ControllerNode::start, py::arg("t_s"), "Arms every timer at t_s and starts over.")
+      .def("start", &ControllerNode::start, py::arg("t_s"),
+           "Arms every timer at t_s and begins from boot-up; latched faults stay latched.")
       .def("receive", &ControllerNode::receive, py::arg("frame"), py::arg("t_s"), "Consumes one received frame.")
       .def(
           "tick",
@@ -91,15 +92,28 @@ void bind_can(py::module_& m) {
             return frames_list(out);
           },
           "The frames that leave the valve safe (setpoint 0, control word DISABLED).")
-      .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"), "Explicit reset of latched faults.")
-      .def("transport_failed", &ControllerNode::transport_failed,
-           "Tells the node a frame could not be sent: latches the transport fault.")
+      .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"),
+           "Explicit reset of latched faults (in the safe phase only): the next tick sends the error-reset EMCY and "
+           "starts over from NMT start.")
+      .def("write_failed", &ControllerNode::write_failed,
+           "Tells the node a frame could not be sent: latches transport_write.")
+      .def("read_failed", &ControllerNode::read_failed,
+           "Tells the node a transport read failed: read_error_limit of them in a row latch transport_read.")
       .def_property_readonly("phase", [](const ControllerNode& n) { return phase_name(n.phase()); })
+      .def_property_readonly("nmt_state", [](const ControllerNode& n) { return static_cast<int>(n.nmt_state()); },
+                             "The node's own NMT state, as its heartbeat sends it (0x00 boot-up, 0x05 operational).")
+      .def_property_readonly("error_register", &ControllerNode::error_register,
+                             "Object 0x1001: the error register bits of every latched fault.")
+      .def_property_readonly("approach",
+                             [](const ControllerNode& n) {
+                               return py::make_tuple(n.approach().offset_m(), n.approach().duration_s());
+                             },
+                             "(offset_m, duration_s) of the blend from the start position onto the trajectory.")
       .def_property_readonly("faults",
                              [](const ControllerNode& n) {
                                py::list names;
                                for (int i = 0; i < kNodeFaultCount; ++i)
-                                 if (n.faults() & (1u << i)) names.append(kNodeFaultNames[i]);
+                                 if (n.faults() & fault_bit(i)) names.append(kNodeFaults[i].name);
                                return names;
                              })
       .def_property_readonly("counters",
@@ -112,13 +126,23 @@ void bind_can(py::module_& m) {
                                d["malformed"] = c.malformed;
                                d["unknown"] = c.unknown;
                                d["error_frames"] = c.error_frames;
+                               d["bus_errors"] = c.bus_errors;
+                               d["discarded"] = c.discarded;
+                               d["device_emcy"] = c.device_emcy;
+                               d["read_errors"] = c.read_errors;
+                               d["nmt_starts"] = c.nmt_starts;
                                d["emcy_sent"] = c.emcy_sent;
                                d["faults"] = c.faults;
                                d["syncs"] = c.syncs;
                                d["resets"] = c.resets;
                                py::dict per;
-                               for (int i = 0; i < kNodeFaultCount; ++i) per[kNodeFaultNames[i]] = c.fault_counts[i];
+                               for (int i = 0; i < kNodeFaultCount; ++i) per[kNodeFaults[i].name] = c.fault_counts[i];
                                d["fault_counts"] = per;
+                               py::dict codes;
+                               const char* devices[kNodeDeviceCount] = {"valve", "position_sensor", "pressure_p1",
+                                                                        "pressure_p2"};
+                               for (int i = 0; i < kNodeDeviceCount; ++i) codes[devices[i]] = c.device_emcy_code[i];
+                               d["device_emcy_code"] = codes;
                                return d;
                              })
       .def_property_readonly("sample", [](const ControllerNode& n) {
@@ -127,6 +151,7 @@ void bind_can(py::module_& m) {
         d["t_s"] = s.t;
         d["t_run_s"] = s.t_run;
         d["x1d_m"] = s.reference.x;
+        d["x1d_dot_m_s"] = s.reference.v;
         d["x1_m"] = s.measurement.position_m;
         d["x2_m_s"] = s.measurement.velocity_m_s;
         d["p1_pa"] = s.measurement.p1_pa;

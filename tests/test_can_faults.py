@@ -15,6 +15,8 @@ delivers them); can_loop hands them to the node as CanFrame(id=0x040 or 0x080, e
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -31,22 +33,33 @@ ONSET_S = 1.0
 ONSET = round(ONSET_S / H)  # the first SYNC the fault affects
 SAFE, ACTIVE = 0x0001, 0x0007
 FAULT_BITS = {name: i for i, name in enumerate(_core.NODE_FAULTS)}
-# EMCY error codes of controller_node.hpp kNodeFaultEmcyCodes (CiA 301 table 21)
-EMCY_CODE = {"heartbeat": 0x8130, "stale": 0x8100, "implausible": 0xFF01, "valve_fault": 0xFF02,
-             "bus_error": 0x8120, "bus_off": 0x8140, "enable_timeout": 0xFF03, "valve_not_active": 0xFF02,
-             "transport": 0x8110}
+# CiA 301 (table 21) error codes and error register bits (0x1001) by class, as the node must send them:
+# communication 0x11, device profile 0x21, manufacturer 0x81, generic only 0x01.
+EMCY_CLASS = {"heartbeat": (0x8130, 0x11), "stale": (0x8250, 0x11), "not_operational": (0x8130, 0x11),
+              "device_emcy": (0xFF10, 0x81), "implausible": (0xFF01, 0x81), "valve_fault": (0xFF02, 0x21),
+              "valve_not_active": (0xFF02, 0x21), "error_passive": (0x8120, 0x11), "bus_off": (0x8140, 0x11),
+              "enable_timeout": (0xFF03, 0x81), "transport": (0x8110, 0x11), "command_not_finite": (0x6100, 0x01),
+              "stall": (0x8110, 0x11), "spool_following": (0xFF04, 0x21), "position_following": (0xFF05, 0x81)}
 DEVICE_OF = {"valve": "valve", "position": "position_sensor", "p1": "pressure_p1", "p2": "pressure_p2"}
 
 
-def emcy_code(fault):
-    for prefix, code in EMCY_CODE.items():
+def emcy_class(fault):
+    for prefix, code in EMCY_CLASS.items():
         if fault.startswith(prefix):
             return code
     raise KeyError(fault)
 
 
+def emcy_code(fault):
+    return emcy_class(fault)[0]
+
+
 def periods(seconds):
     return round(seconds / H)
+
+
+def test_every_fault_of_the_node_has_its_class_here():
+    assert set(FAULT_BITS) == {f for f in FAULT_BITS if emcy_class(f)}
 
 
 # -- the detection bounds, from rig.toml --------------------------------------------------
@@ -71,10 +84,34 @@ def stale_bound(result, fault):
 
 
 def next_tick_bound(result, fault):
-    """A value the node checks on arrival (implausible value, valve state, error frame): sent at SYNC
-    ONSET, received and latched at tick ONSET + 1. A failed send at tick ONSET latches at once: the
-    safe state from tick ONSET + 1."""
+    """A frame the node checks on arrival (a value, the valve's state, a heartbeat's NMT state, an EMCY, an
+    error frame): sent at SYNC ONSET, received and latched at tick ONSET + 1. A failed send at tick ONSET
+    latches at once: the safe state from tick ONSET + 1."""
     return ONSET + 1, ONSET + 1
+
+
+def onset_bound(result, fault):
+    """Seen at tick ONSET itself: the stall (the first tick after it), the read error that completes
+    read_error_limit in a row (failures from tick ONSET − read_error_limit + 1 on)."""
+    return ONSET, ONSET
+
+
+def spool_following_bound(result, fault):
+    """The valve reports a spool far off its setpoint from SYNC ONSET (seen at tick ONSET + 1): latched
+    spool_following_time_s later, exactly."""
+    k = ONSET + 1 + periods(MAP["supervision"]["spool_following_time_s"])
+    return k, k
+
+
+def position_following_bound(result, fault):
+    """The first tick k0 at which the node's |x − r| exceeds the band (the sensor reports a false 8 mm from
+    SYNC ONSET on); latched position_following_time_s later, exactly, the band exceeded every tick between."""
+    band = MAP["supervision"]["position_following_band_m"]
+    beyond = np.abs(result["e"]) > band
+    k0 = ONSET + int(np.argmax(beyond[ONSET:]))
+    k = k0 + periods(MAP["supervision"]["position_following_time_s"])
+    assert np.all(beyond[k0:k + 1]), "the band was left and re-entered: the test's premise failed"
+    return k, k
 
 
 def enable_bound(result, fault):
@@ -83,6 +120,7 @@ def enable_bound(result, fault):
     return n, n + 1
 
 
+READ_LIMIT = MAP["supervision"]["read_error_limit"]
 # (fault the node must latch, run_in_process keywords: the rig's faults etc., rig time, the bound)
 CASES = [
     ("heartbeat_valve", {"faults": ["drop-heartbeat:valve@1.0"]}, 1.3, heartbeat_bound),
@@ -91,34 +129,52 @@ CASES = [
     ("stale_valve", {"faults": ["freeze:valve@1.0"]}, 1.1, stale_bound),
     ("stale_position", {"faults": ["freeze:position_sensor@1.0"]}, 1.1, stale_bound),
     ("stale_p1", {"faults": ["freeze:pressure_p1@1.0"]}, 1.1, stale_bound),
+    ("not_operational_position", {"faults": ["reboot:position_sensor@1.0"]}, 1.1, next_tick_bound),
+    ("not_operational_p2", {"faults": ["reboot:pressure_p2@1.0"]}, 1.1, next_tick_bound),
+    ("device_emcy_p1", {"faults": ["emcy:pressure_p1=0x5000@1.0"]}, 1.1, next_tick_bound),
     ("implausible_position", {"faults": ["implausible:position_sensor=0.2@1.0"]}, 1.1, next_tick_bound),
     ("implausible_velocity", {"faults": ["implausible:position_sensor.velocity=-5.0@1.0"]}, 1.1, next_tick_bound),
     ("implausible_p1", {"faults": ["implausible:pressure_p1=nan@1.0"]}, 1.1, next_tick_bound),
     ("implausible_p2", {"faults": ["implausible:pressure_p2=2e7@1.0"]}, 1.1, next_tick_bound),
     ("implausible_spool", {"faults": ["implausible:valve=12.0@1.0"]}, 1.1, next_tick_bound),
-    ("valve_fault", {"faults": ["valve-fault@1.0"]}, 1.1, next_tick_bound),
+    ("valve_fault", {"faults": ["valve-fault@1.0"]}, 1.1, next_tick_bound),  # with the valve's own EMCY
     ("valve_not_active", {"faults": ["valve-not-ready@1.0"]}, 1.1, next_tick_bound),  # drops to INIT
-    ("bus_error", {"faults": ["bus-error@1.0"]}, 1.1, next_tick_bound),
+    ("error_passive", {"faults": ["error-passive@1.0"]}, 1.1, next_tick_bound),
     ("bus_off", {"faults": ["bus-off@1.0"]}, 1.1, next_tick_bound),
     ("heartbeat_p2", {"devices": ("valve", "position_sensor", "pressure_p1")}, 0.3, heartbeat_bound),
     ("enable_timeout", {"faults": ["valve-not-ready@0"]}, 2.1, enable_bound),
-    pytest.param("transport", {"transport_failures": [1.0]}, 1.1, next_tick_bound),
+    ("transport_write", {"transport_failures": [1.0]}, 1.1, next_tick_bound),
+    ("transport_read", {"read_failures": [(ONSET - READ_LIMIT + 1 + i) * H for i in range(READ_LIMIT)]}, 1.1,
+     onset_bound),
+    ("stall", {"stalls": [(1.0, 10)]}, 1.1, onset_bound),
+    ("spool_following", {"faults": ["implausible:valve=5.0@1.0"]}, 1.1, spool_following_bound),
+    ("position_following", {"faults": ["implausible:position_sensor=0.008@1.0"]}, 1.3, position_following_bound),
 ]
-IDS = ["heartbeat_p2-never-speaks" if "devices" in c[1] else c[0] for c in CASES[:-1]] + ["transport"]
+IDS = ["heartbeat_p2-never-speaks" if "devices" in c[1] else c[0] for c in CASES]
 EXPECTED_VALVE = {"valve_fault": "FAULT_DISABLED", "enable_timeout": "INIT", "valve_not_active": "INIT"}
+# Faults a cause latches together with the one under test, in the same tick.
+ALSO = {"valve_fault": ["device_emcy_valve"]}  # the valve's EMCY 0x5000 comes with its fault state
 
 
 def detection(result, fault):
-    """The tick the node reported `fault`: its one EMCY, with everything the fault reaction promises."""
+    """The tick the node reported `fault`: its EMCY (code, error register, fault bit), with everything the
+    fault reaction promises; `ALSO` faults in the same tick."""
+    expected = sorted([fault] + ALSO.get(fault, []), key=FAULT_BITS.get)
     emcy = result["emcy"]
-    assert len(emcy) == 1, emcy
-    k, t, code, bit = emcy[0]
-    assert (code, bit) == (emcy_code(fault), FAULT_BITS[fault])
-    assert result["faults"] == [fault]
+    assert [e[3] for e in emcy] == [FAULT_BITS[f] for f in expected], emcy
+    k = emcy[0][0]
+    register = 0
+    for f in expected:
+        register |= emcy_class(f)[1]
+    for f, (kk, t, code, bit, reg, detail) in zip(expected, emcy):
+        assert kk == k and code == emcy_code(f)
+        assert reg == register  # object 0x1001 when it went out: every fault latched by then
+    assert result["faults"] == expected
     counters = result["counters"]
-    assert counters["emcy_sent"] == 1 and counters["faults"] == 1
-    assert counters["fault_counts"][fault] == 1 and sum(counters["fault_counts"].values()) == 1
-    assert result["emcy_sent"][k - 1] == 0 and result["emcy_sent"][k] == 1
+    assert counters["emcy_sent"] == len(expected) and counters["faults"] == len(expected)
+    assert all(counters["fault_counts"][f] == 1 for f in expected)
+    assert sum(counters["fault_counts"].values()) == len(expected)
+    assert result["emcy_sent"][k - 1] == 0 and result["emcy_sent"][k] == len(expected)
     return k
 
 
@@ -137,7 +193,7 @@ def test_fault_is_detected_in_time_and_latches_the_safe_state(fault, kw, duratio
     # from the detection tick on: the safe state, every tick, latched
     assert np.all(phase[k:] == "safe")
     assert np.all(cw[k:] == SAFE) and np.all(sp[k:] == 0)
-    assert all(f == [fault] for f in result["faults_trace"][k:])
+    assert all(f == result["faults"] for f in result["faults_trace"][k:])
     assert result["emcy"][0][0] == k  # sent with the first safe RPDO
     # the rig obeyed: spool centred from SYNC k on, the valve left disabled
     rig = result["rig"]
@@ -146,18 +202,55 @@ def test_fault_is_detected_in_time_and_latches_the_safe_state(fault, kw, duratio
     expected_valve = EXPECTED_VALVE.get(fault, "DISABLED")
     assert rig.valve_state == expected_valve
     assert set(rig.valve_states[k:]) == {expected_valve}
-    # and saw the node's EMCY on the bus, with the first safe RPDO (before or after that period's SYNC)
-    [(t, cob_id, code, *_)] = rig.emcy_received
-    assert (cob_id, code) == (CONTROLLER_EMCY, emcy_code(fault)) and periods(t) in (k, k + 1)
+    # and saw the node's EMCYs on the bus, with the first safe RPDO (before or after that period's SYNC)
+    node_emcy = [e for e in rig.emcy_received if e[1] == CONTROLLER_EMCY]
+    assert [code for _, _, code, *_ in node_emcy] == [emcy_code(f) for f in result["faults"]]
+    assert all(periods(t) in (k, k + 1) for t, *_ in node_emcy)
+
+
+def test_the_stall_is_reported_with_its_length_and_what_arrived_across_it_is_never_used():
+    result = run_in_process(RIG, 1.1, stalls=[(1.0, 10)])
+    k = detection(result, "stall")
+    [(_, _, _, _, _, detail)] = result["emcy"]
+    assert detail == 11  # periods from the tick before the stall to the one after it
+    # the rig's answers to SYNC ONSET − 1 were pending across it: discarded, not taken as this period's data
+    before = (ONSET - 1) * H
+    answered = 4 + sum(1 for sent in result["rig"].heartbeats.values() for t, _ in sent if abs(t - before) < H / 2)
+    assert result["counters"]["discarded"] == answered  # the TPDOs (and heartbeats) of SYNC ONSET − 1
+    assert result["samples"][k]["x1_m"] == result["samples"][k - 1]["x1_m"]
+
+
+def test_a_stall_of_400_ms_latches_at_the_first_tick_after_it():
+    # The issue as measured: a 300-500 ms stall latched nothing and its buffered frames counted as fresh.
+    result = run_in_process(RIG, 1.1, stalls=[(1.0, 400)])
+    phase = result["phase"]
+    assert phase[ONSET - 1] == "running" and np.all(phase[ONSET:] == "safe")
+    assert np.all(result["control_word"][ONSET:] == SAFE)
+    latched = set(result["faults"])
+    assert "stall" in latched  # with every heartbeat timed out by the same clock: 0.4 s > 0.15 s
+    assert latched == {"stall"} | {f"heartbeat_{d}" for d in DEVICE_OF}
+    assert {e[0] for e in result["emcy"]} <= {ONSET, ONSET + 1}
+    assert result["counters"]["discarded"] > 0
+
+
+def test_bus_errors_below_error_passive_are_counted_not_latched():
+    result = run_in_process(RIG, 1.1, faults=["bus-error@1.0"])
+    assert result["faults"] == [] and result["counters"]["emcy_sent"] == 0
+    assert result["counters"]["error_frames"] == 1 and result["counters"]["bus_errors"] == 1
+    assert np.all(result["phase"][4:] == "running")
 
 
 def test_valve_fault_state_and_emcy_of_the_valve():
     result = run_in_process(RIG, 1.05, faults=["valve-fault@1.0"])
     rig, valve = result["rig"], result["valve"]
-    # the valve's own EMCY (0x080 + 16, device hardware) at the SYNC of the fault; the node counts it unknown
-    assert rig.emcy_sent == [(1.0, 0x080 + MAP["valve"]["node_id"], 0x5000)]
-    assert result["counters"]["unknown"] == 1
+    # the valve's own EMCY (0x080 + 16, device hardware) at the SYNC of the fault: the node latches it,
+    # and its EMCY carries the valve's code and node id as detail
+    valve_id = MAP["valve"]["node_id"]
+    assert rig.emcy_sent == [(1.0, 0x080 + valve_id, 0x5000)]
+    assert result["counters"]["device_emcy"] == 1 and result["counters"]["unknown"] == 0
+    assert result["counters"]["device_emcy_code"]["valve"] == 0x5000
     k = detection(result, "valve_fault")
+    assert result["emcy"][0][5] == 0x5000 | valve_id << 16
     assert list(valve[k - 1:k + 2]) == ["ACTIVE", "FAULT_HOLD", "FAULT_DISABLED"]  # as the node decoded them
     assert rig.valve_states[ONSET:ONSET + 2] == ["FAULT_HOLD", "FAULT_DISABLED"]
 
@@ -208,15 +301,76 @@ def test_after_reset_with_the_cause_gone_the_node_runs_again(fault, kw, reset):
     phase, cw = result["phase"], result["control_word"]
     r = periods(reset_s)
     assert phase[r - 1] == "safe" and cw[r - 1] == SAFE  # latched up to the reset
-    assert result["faults_trace"][r - 1] == [fault]
+    assert result["faults_trace"][r - 1] == sorted([fault] + ALSO.get(fault, []), key=FAULT_BITS.get)
     start = r + int(np.argmax(phase[r:] == "running"))
     walk = [0x0009, 0x0003, 0x0007] if fault == "valve_fault" else [0x0003, 0x0007]  # R edge first if faulted
     assert start <= r + periods(max(MAP[d]["heartbeat_period_s"] for d in DEVICE_OF.values())) + len(walk) + 2
     assert np.all(phase[r:start] == "enabling") and np.all(phase[start:] == "running")
     assert [c for c in cw[r:start] if c >= 0] == walk and np.all(cw[start:] == ACTIVE)
     assert result["faults"] == [] and result["counters"]["resets"] == 1
-    assert result["counters"]["emcy_sent"] == 1  # the one of the fault, nothing new
+    # the fault's EMCYs, then the error reset (0x0000, error register 0) in the tick after the reset
+    reported = [fault] + ALSO.get(fault, [])
+    assert result["counters"]["emcy_sent"] == len(reported) + 1
+    reset_emcy = result["emcy"][-1]
+    assert reset_emcy[0] == r and reset_emcy[2:5] == (0x0000, 0, 0)
     assert result["rig"].valve_state == "ACTIVE"
     assert np.abs(result["e"][start + periods(0.1):]).max() < 0.5e-3
     if fault == "valve_fault":
         assert result["rig"].emcy_sent[-1][2] == 0x0000  # the valve's error-reset EMCY
+
+
+# -- start-up: devices that boot late or again, and a start far from the trajectory ---------------
+
+
+def test_a_device_that_boots_after_the_controller_is_started_and_the_loop_runs():
+    # The issue as measured: NMT start went out once, so a device that booted later never ran.
+    result = run_in_process(RIG, 0.3, faults=["power-on:pressure_p2@0.05"])
+    rig, counters = result["rig"], result["counters"]
+    boot = rig.heartbeats["pressure_p2"][0]
+    assert boot == (0.05, 0x00)  # its boot-up message, at the SYNC it was switched on
+    assert result["faults"] == [] and counters["nmt_starts"] == 4 + 1  # one each at tick 0, then p2 again
+    phase = result["phase"]
+    start = int(np.argmax(phase == "running"))
+    assert periods(0.05) < start <= periods(0.05) + 6  # heard it, started it, walked the valve up
+    assert np.all(phase[start:] == "running") and rig.nmt["pressure_p2"] == "OPERATIONAL"
+
+
+def test_a_device_rebooting_while_enabling_is_started_again():
+    result = run_in_process(RIG, 0.3, faults=["reboot:valve@0.002"])
+    rig = result["rig"]
+    assert [s for _, s in rig.heartbeats["valve"]].count(0x00) == 2  # booted twice
+    assert result["faults"] == [] and result["counters"]["nmt_starts"] == 5
+    assert result["phase"][-1] == "running" and rig.valve_state == "ACTIVE"
+
+
+def _rig_with_approach(tmp_path, **values):
+    text = RIG.read_text().replace('scenario = "scenario.toml"', f'scenario = "{RIG.parent / "scenario.toml"}"')
+    for key, value in values.items():
+        text = re.sub(rf"^{key} = [^ ]+", f"{key} = {value}", text, count=1, flags=re.MULTILINE)
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+def test_a_start_50_mm_off_moves_onto_the_trajectory_without_saturating():
+    # The issue as measured: 50 mm from x1d(0), the valve ran 92 ms at full opening, no fault.
+    result = run_in_process(RIG, 2.6, start_position_m=0.05)
+    offset, duration = result["node"].approach
+    start = int(np.argmax(result["phase"] == "running"))
+    assert offset == pytest.approx(0.05, abs=1e-4)  # from where the sensor saw the piston
+    assert duration == pytest.approx(35 / 16 * offset / MAP["approach"]["speed_m_s"])
+    assert result["faults"] == [] and np.all(result["phase"][start:] == "running")
+    full = MAP["valve"]["full_scale_command"]
+    assert np.abs(result["u"]).max() < 0.5 * full  # far from saturating
+    assert np.abs(result["e"][start:]).max() < 1e-3  # e = x − r, r starting at x(0)
+    end = start + periods(duration) + 1
+    assert np.abs(result["e"][end:]).max() < 0.2e-3
+
+
+def test_without_the_approach_the_same_start_saturates_the_valve(tmp_path):
+    # The check of the check above: with every start error handed to the controller as it is.
+    rig = _rig_with_approach(tmp_path, max_start_error_m=0.009)
+    result = run_in_process(rig, 0.2, start_position_m=0.005, eds_dir=RIG.parent)
+    assert result["node"].approach == (0.0, 0.0)
+    full = MAP["valve"]["full_scale_command"]
+    assert np.abs(result["u"]).max() >= full  # 5 mm at once: the valve at full opening

@@ -84,7 +84,7 @@ def test_simultaneous_faults_still_send_the_safe_state_first_and_report_every_fa
     loop = Loop()
     loop.enable()
     nan = float("nan")
-    burst = [core.CanFrame(0x040, bytes(8), error=True), core.CanFrame(0x004, bytes(8), error=True),
+    burst = [core.CanFrame(0x040, bytes(8), error=True), core.CanFrame(0x004, bytes([0, 0x30, 0, 0, 0, 0, 0, 0]), error=True),
              valve_status(FAULT_HOLD, 32000)] + sensors(x=5.0, v=5.0, p1=nan, p2=1e9)
     out = loop.step(burst)
     assert loop.node.phase == "safe"
@@ -92,7 +92,7 @@ def test_simultaneous_faults_still_send_the_safe_state_first_and_report_every_fa
     assert any(f.id == 0x080 for f in out)  # SYNC too
     assert loop.node.counters["dropped"] == 0
     latched = set(loop.node.faults)
-    assert {"bus_off", "bus_error", "valve_fault", "implausible_spool", "implausible_position",
+    assert {"bus_off", "error_passive", "valve_fault", "implausible_spool", "implausible_position",
             "implausible_velocity", "implausible_p1", "implausible_p2"} <= latched
     emcy = sum(1 for f in out if f.id == 0x080 + MAP["bus"]["controller_node_id"])
     for _ in range(3):
@@ -158,3 +158,86 @@ def test_reset_forgets_received_values_and_waits_for_fresh_data():
 def test_spool_setpoint_is_clamped_to_100_percent(u, counts):
     # Through the bound controller node: a reference far away drives u to the limit.
     assert core.spool_counts(u, 10.0) == counts
+
+
+CONTROLLER = MAP["bus"]["controller_node_id"]
+
+
+def test_the_first_tick_sends_boot_up_and_nmt_start_to_each_device_then_heartbeats_say_operational():
+    node = core.ControllerNode(RIG)
+    out = node.tick(0.0)
+    assert (out[0].id, out[0].data) == (0x700 + CONTROLLER, b"\x00")  # boot-up, first
+    starts = [f.data for f in out if f.id == 0x000]
+    assert starts == [bytes([0x01, n]) for n in NODES.values()]  # NMT start, per device, by node id
+    assert [f.id for f in out].index(0x080) > [f.id for f in out].index(0x000)  # before SYNC: answered at once
+    assert node.nmt_state == 0x05
+    beats = []
+    for k in range(1, periods_of(MAP["bus"]["heartbeat_period_s"]) + 2):
+        beats += [f.data for f in node.tick(k * PERIOD) if f.id == 0x700 + CONTROLLER]
+    assert beats == [b"\x05"]  # one heartbeat period later, with the node's state
+
+
+def periods_of(seconds):
+    return round(seconds / PERIOD)
+
+
+def test_a_fault_seen_before_the_first_tick_stays_latched():
+    # The issue as measured: start() ran inside the first tick and erased what receive() had latched.
+    node = core.ControllerNode(RIG)
+    node.receive(core.CanFrame(0x040, bytes(8), error=True), 0.0)  # bus-off
+    out = node.tick(0.0)
+    assert node.faults == ["bus_off"] and node.phase == "safe"
+    assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
+    assert [f.data[:2] for f in out if f.id == 0x080 + CONTROLLER] == [bytes([0x40, 0x81])]  # EMCY 0x8140
+
+
+def test_a_device_heartbeat_that_is_not_operational_while_running_is_a_fault():
+    loop = Loop()
+    loop.enable()
+    beats = heartbeats()
+    beats[1] = core.CanFrame(0x700 + NODES["position_sensor"], bytes([0x7F]))  # pre-operational
+    out = loop.step(beats + [valve_status(ACTIVE)] + sensors())
+    assert loop.node.faults == ["not_operational_position"]
+    assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
+
+
+def test_a_device_emcy_is_a_fault_and_its_error_reset_is_not():
+    loop = Loop()
+    loop.enable()
+    valve_emcy = 0x080 + NODES["valve"]
+    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors() + [core.CanFrame(valve_emcy, bytes(8))])
+    assert loop.node.faults == [] and loop.node.counters["device_emcy"] == 1
+    out = loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors()
+                    + [core.CanFrame(valve_emcy, struct.pack("<HB5s", 0x3210, 0x05, bytes(5)))])
+    assert loop.node.faults == ["device_emcy_valve"]
+    assert loop.node.counters["device_emcy_code"]["valve"] == 0x3210
+    [emcy] = [f for f in out if f.id == 0x080 + CONTROLLER]
+    code, register, bit, detail = struct.unpack("<HBBI", emcy.data)
+    assert (code, register, bit) == (0xFF10, 0x81, core.NODE_FAULTS.index("device_emcy_valve"))
+    assert detail == 0x3210 | NODES["valve"] << 16
+
+
+def test_reset_sends_the_error_reset_emcy_with_the_next_tick():
+    loop = Loop()
+    loop.enable()
+    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors(p1=float("nan")))
+    assert loop.node.faults == ["implausible_p1"] and loop.node.error_register == 0x81
+    loop.node.reset_faults(loop.k * PERIOD)
+    assert loop.node.error_register == 0
+    out = loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())
+    assert [f.data for f in out if f.id == 0x080 + CONTROLLER] == [bytes(8)]  # 0x0000, register 0
+    assert not any(f.id == 0x700 + CONTROLLER and f.data == b"\x00" for f in out)  # no second boot-up
+
+
+def test_read_errors_in_a_row_latch_and_a_frame_between_them_does_not():
+    limit = MAP["supervision"]["read_error_limit"]
+    loop = Loop()
+    loop.enable()
+    for _ in range(limit - 1):
+        loop.node.read_failed()
+    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())  # frames read: the row is broken
+    for _ in range(limit - 1):
+        loop.node.read_failed()
+    assert loop.node.faults == []
+    loop.node.read_failed()
+    assert loop.node.faults == ["transport_read"] and loop.node.counters["read_errors"] == 2 * limit - 1

@@ -1,13 +1,24 @@
-// libFuzzer target: the controller node's frame handling.
+// libFuzzer target: the controller node's frame handling, checked both ways.
 //
 // The input is a sequence of 13-byte records, each one frame and a time step:
 //   [flags, id_lo, id_hi, dlc, data0..data7, dt]
 // flags bit 0: tick after this frame; bit 1: remote; bit 2: error frame;
-// bit 3: extended id. ids are masked to 11 (or 29) bits, the dlc to 0..15 as a
-// raw DLC field can carry. The node must never crash, read out of bounds or
-// overflow (ASan/UBSan), and must keep its safety invariant: once a fault is
-// latched, every tick sends exactly one valve RPDO and it is the safe state
-// (control word DISABLED, setpoint 0) until reset; no frame is ever dropped.
+// bit 3: extended id; bit 4: reset_faults() before the frame; bit 5: the
+// tick's first frame fails to send (write_failed); bit 6: the transport read
+// fails instead of delivering the frame (read_failed). ids are masked to 11
+// (or 29) bits, the dlc to 0..15 as a raw DLC field can carry; dt advances
+// time by dt/16 periods, so gaps of many periods (stalls) come up.
+//
+// The node must never crash, read out of bounds or overflow (ASan/UBSan).
+// And, against an oracle written here from the rules of controller_node.hpp:
+//   - what must latch does: bus-off and error-passive frames; a NaN or
+//     out-of-range value of any sensor, an undecodable valve status, a
+//     spool beyond its plausible range; the valve in a fault state, or out of
+//     ACTIVE, while running; a tick or frame after a stall;
+//   - once a fault is latched, nothing but the safe state goes out: each tick
+//     sends exactly one valve RPDO, DISABLED with setpoint 0, and otherwise
+//     only SYNC, the node's heartbeat and its EMCYs; no frame is ever dropped.
+#include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -18,7 +29,9 @@
 
 namespace {
 
-std::optional<ehservo::RigConfig> g_rig;
+using namespace ehservo;
+
+std::optional<RigConfig> g_rig;
 
 void require(bool ok, const char* what) {
   if (!ok) {
@@ -27,10 +40,69 @@ void require(bool ok, const char* what) {
   }
 }
 
+bool implausible(const PdoSignal& s, const CanFrame& f) {
+  const Scalar x = s.decode(f);
+  return !(std::isfinite(x) && x >= s.plausible_min && x <= s.plausible_max);
+}
+
+bool is(const CanFrame& f, int cob_id, int dlc) {
+  return !f.error && !f.extended && !f.remote && f.id == static_cast<std::uint32_t>(cob_id) && f.dlc == dlc;
+}
+
+// The faults `f` must latch, received at t by a node in `phase` whose last
+// tick was at `last_tick` (NaN before the first).
+NodeFaultMask must_latch(const CanMap& m, const CanFrame& f, NodePhase phase, Scalar t, Scalar last_tick) {
+  if (f.error) {
+    if (f.id & kCanErrorBusOff) return fault_bit(kFaultBusOff);
+    if ((f.id & kCanErrorControllerProblem) && (f.data[1] & (kCanErrorRxPassive | kCanErrorTxPassive)))
+      return fault_bit(kFaultErrorPassive);
+    return 0;
+  }
+  if (t - last_tick > (m.bus.stale_sync_periods + 0.5) * m.bus.sync_period_s) return fault_bit(kFaultStall);
+  NodeFaultMask must = 0;
+  if (is(f, m.valve.device.tpdo_cob_id, 4)) {
+    const cia408::ValveState s = cia408::decode_status(canopen::get_u16(f, 0));
+    if (s == cia408::ValveState::kUnknown) must |= fault_bit(kFaultValveNotActive);
+    if (phase == NodePhase::kRunning && s != cia408::ValveState::kActive)
+      must |= fault_bit(cia408::is_fault(s) ? kFaultValveReported : kFaultValveNotActive);
+    const Scalar spool = cia408::spool_value(canopen::get_i16(f, 2), m.valve.full_scale_command);
+    if (!(std::abs(spool) <= m.valve.plausible_spool_max * m.valve.full_scale_command))
+      must |= fault_bit(kFaultImplausibleSpool);
+  }
+  const PositionSensorParams& ps = m.position_sensor;
+  if (is(f, ps.device.tpdo_cob_id, ps.device.tpdo_dlc)) {
+    if (implausible(ps.position, f)) must |= fault_bit(kFaultImplausiblePosition);
+    if (implausible(ps.velocity, f)) must |= fault_bit(kFaultImplausibleVelocity);
+  }
+  if (is(f, m.pressure_p1.device.tpdo_cob_id, m.pressure_p1.device.tpdo_dlc) && implausible(m.pressure_p1.pressure, f))
+    must |= fault_bit(kFaultImplausibleP1);
+  if (is(f, m.pressure_p2.device.tpdo_cob_id, m.pressure_p2.device.tpdo_dlc) && implausible(m.pressure_p2.pressure, f))
+    must |= fault_bit(kFaultImplausibleP2);
+  return must;
+}
+
+// Every frame of a tick with a fault latched: the one safe valve RPDO, SYNC,
+// the node's heartbeat and EMCYs, nothing else.
+void require_only_the_safe_state(const CanMap& m, const NodeFrames& out) {
+  const auto own = static_cast<std::uint8_t>(m.bus.controller_node_id);
+  int rpdos = 0;
+  for (const CanFrame& o : out) {
+    if (o.id == static_cast<std::uint32_t>(m.valve.rpdo_cob_id)) {
+      ++rpdos;
+      require(canopen::get_u16(o, 0) == cia408::kCommandDisabled && canopen::get_i16(o, 2) == 0,
+              "the valve RPDO is the safe state while a fault is latched");
+      continue;
+    }
+    require(o.id == canopen::kSyncCobId || o.id == canopen::heartbeat_cob_id(own) || o.id == canopen::emcy_cob_id(own),
+            "with a fault latched only the safe RPDO, SYNC, the heartbeat and EMCYs go out");
+  }
+  require(rpdos == 1, "every tick with a fault latched sends exactly one safe valve RPDO");
+}
+
 }  // namespace
 
 extern "C" int LLVMFuzzerInitialize(int*, char***) {
-  ehservo::RigLoadResult r = ehservo::load_rig_file(EHSERVO_RIG_FILE);
+  RigLoadResult r = load_rig_file(EHSERVO_RIG_FILE);
   if (!r.config) {
     for (const auto& i : r.issues) std::fprintf(stderr, "%s\n", i.str().c_str());
     std::abort();
@@ -40,14 +112,16 @@ extern "C" int LLVMFuzzerInitialize(int*, char***) {
 }
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
-  using namespace ehservo;
   ControllerNode<AnyController> node = make_controller_node(*g_rig);
-  const double period = g_rig->can.bus.sync_period_s;
+  const CanMap& m = g_rig->can;
+  const double period = m.bus.sync_period_s;
   double t = 0;
+  double last_tick = std::nan("");
   node.start(t);
   NodeFrames out;
   for (std::size_t at = 0; at + 13 <= size; at += 13) {
     const std::uint8_t* r = data + at;
+    if (r[0] & 16) node.reset_faults(t);
     CanFrame f;
     f.remote = r[0] & 2;
     f.error = r[0] & 4;
@@ -58,24 +132,27 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
     if (f.dlc > 8) f.dlc = 8;  // as SocketCAN delivers it (can_frame.len <= 8)
     for (int i = 0; i < 8; ++i) f.data[i] = r[4 + i];
     t += r[12] * period / 16;
-    node.receive(f, t);
+    if (r[0] & 64) {
+      node.read_failed();
+    } else {
+      const NodeFaultMask must = must_latch(m, f, node.phase(), t, last_tick);
+      node.receive(f, t);
+      require((node.faults() & must) == must, "a frame that must latch a fault did");
+    }
     if (r[0] & 1) {
+      const NodeFaultMask must = t - last_tick > (m.bus.stale_sync_periods + 0.5) * period ? fault_bit(kFaultStall) : 0;
       const bool faulted = node.faults() != 0;
       out.clear();
       node.tick(t, out);
-      require(out.size() <= 8, "at most 8 frames per tick");
+      last_tick = t;
+      require((node.faults() & must) == must, "a tick after a stall latches the stall");
+      require(out.size() <= kNodeFramesCapacity, "at most 8 frames per tick");
       require(node.counters().dropped == 0, "no frame is ever dropped");
       if (faulted || node.faults() != 0) {
         require(node.phase() == NodePhase::kSafe, "a latched fault puts the node in the safe phase");
-        int rpdos = 0;
-        for (const CanFrame& o : out) {
-          if (o.id != static_cast<std::uint32_t>(g_rig->can.valve.rpdo_cob_id)) continue;
-          ++rpdos;
-          require(canopen::get_u16(o, 0) == cia408::kCommandDisabled && canopen::get_i16(o, 2) == 0,
-                  "the valve RPDO is the safe state while a fault is latched");
-        }
-        require(rpdos == 1, "every tick with a fault latched sends exactly one safe valve RPDO");
+        require_only_the_safe_state(m, out);
       }
+      if (r[0] & 32) node.write_failed();
       t += period;
     }
   }

@@ -61,6 +61,7 @@ ehservo_add_test(ehservo_unit_tests
     test_adaptive_robust_law.cpp
     test_simulator.cpp
     test_turning_phasor.cpp
+    test_trajectory_approach.cpp
   LIBS ehservo::ehservo)
 
 ehservo_add_test(ehservo_config_tests

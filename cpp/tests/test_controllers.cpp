@@ -434,3 +434,25 @@ TEST_CASE("PPRC (adaptation = false) keeps theta_hat = theta_hat(0), PPARC and P
             .any());
   CHECK((full.data.col(kNetwork1).array() != 0).any());
 }
+
+TEST_CASE("ARC+ESO+NN held 5 mm off (an end stop, a stuck spool) stays finite: its observer sees the applied u") {
+  // The issue as measured: fed the unsaturated u, the observer integrated an authority the valve does not
+  // have and the controller reached NaN 7 steps after a 5 mm error was held.
+  const CaseConfig& c = load("case2.toml");
+  ArcEsoNn ctrl = make_arc_eso_nn(c, "C2");
+  ctrl.reset();
+  const double h = c.simulation.controller_period_s, limit = c.controller_model.command_limit;
+  ReferenceGrid reference(c.trajectory, h);
+  int saturated = 0;
+  for (long k = 0; k < 20000; ++k) {  // 2 s
+    const double t = static_cast<double>(k) * h;
+    const Reference r = reference.at(t);
+    const Measurement y{r.x + 0.005, 0.0, c.initial_state.p1_pa, c.initial_state.p2_pa};  // held 5 mm off
+    const double u = ctrl.update(t, r, y);
+    REQUIRE_MESSAGE(std::isfinite(u), "u not finite at step ", k);
+    REQUIRE(ctrl.observer().state().allFinite());
+    saturated += std::abs(u) > limit;
+  }
+  INFO("steps with |u| > command_limit: ", saturated);
+  CHECK(saturated > 10000);
+}

@@ -12,7 +12,7 @@ steps the loop one SYNC period at a time, k = 0, 1, …, t = k · sync_period_s:
 3. ``node.tick(t)`` → its frames are sent on the controller side (RPDO, SYNC,
    NMT, heartbeat, EMCY); a send the bus refuses (``can.CanError``), or one
    scheduled to fail by ``transport_failures``, is not sent and is reported
-   with ``node.transport_failed()``, as the real-time loop does;
+   with ``node.write_failed()``, as the real-time loop does;
 4. ``rig.poll(0)`` processes them. The virtual bus delivers synchronously
    between Bus objects of a channel (``send`` puts a copy into every other
    queue before it returns): the loop checks that the rig processed exactly
@@ -54,40 +54,61 @@ def message_from_frame(frame: _core.CanFrame) -> can.Message:
                        is_remote_frame=frame.remote, is_error_frame=frame.error, check=False)
 
 
+def _tick_of(t: float, period: float) -> int:
+    """The first tick at or after rig time t."""
+    if not (math.isfinite(t) and t >= 0):
+        raise ValueError(f"a time must be finite and >= 0, got {t!r}")
+    return max(0, math.ceil(t / period - 1e-9))
+
+
 def _reset_schedule(resets: Iterable, period: float) -> dict[int, str]:
     schedule = {}
     for r in resets:
         t, where = (r, "before_tick") if isinstance(r, (int, float)) else r
         if where not in ("before_tick", "before_receive"):
             raise ValueError(f"a reset applies 'before_tick' or 'before_receive', got {where!r}")
-        if not (math.isfinite(t) and t >= 0):
-            raise ValueError(f"a reset time must be finite and >= 0, got {t!r}")
-        schedule[max(0, math.ceil(t / period - 1e-9))] = where
+        schedule[_tick_of(t, period)] = where
     return schedule
 
 
 def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence = (), log: Optional[str | Path] = None,
                    resets: Iterable = (), devices: Iterable[str] = DEVICES,
-                   eds_dir: Optional[str | Path] = None, transport_failures: Iterable[float] = ()) -> dict:
+                   eds_dir: Optional[str | Path] = None, transport_failures: Iterable[float] = (),
+                   read_failures: Iterable[float] = (), stalls: Iterable[tuple[float, int]] = (),
+                   scenario_overrides: Sequence[tuple[str, str]] = (),
+                   start_position_m: Optional[float] = None) -> dict:
     """Runs the controller node against the simulated rig for `duration_s` (whole SYNC periods).
 
     faults: fault specs for the rig (``ehservo.rig.parse_fault`` strings or FaultSpecs);
     log: a .asc/.blf bus log of the rig's side; resets: times (s) at which to call
     ``node.reset_faults`` (or ``(t, "before_receive")``); devices: the devices the rig simulates;
-    transport_failures: times (s) at whose tick the first frame's send fails (a full TX queue).
+    transport_failures: times (s) at whose tick the first frame's send fails (a full TX queue);
+    read_failures: times (s) at whose tick the transport read fails instead of delivering what is
+    pending (it stays queued for the next tick), reported with ``node.read_failed()``;
+    scenario_overrides: (dotted key, TOML value) pairs for the rig's scenario (``load_rig``);
+    start_position_m: where the rig's piston stands at the start (default: the scenario's);
+    stalls: (time s, periods) pairs: from the tick at that rig time on, the node's clock is that many
+    periods ahead, as after a loop that did not run for them (the rig, lock-step with SYNC, saw
+    none of them; the node's t is rig time plus every stall so far).
 
     Returns numpy arrays per tick — t, t_run, x1d, x1, e = x1 − x1d (all as the node saw
     them: x1 is the position it used, from the previous SYNC), u, phase, valve (the valve
     state the node decoded), control_word and setpoint_counts of the valve RPDO it sent
     (−1 if none), emcy_sent — the per-tick lists samples, faults_trace, counters_trace,
-    emcy (k, t, error code, fault bit of every EMCY the node sent), the node's final
+    emcy (k, t, error code, fault bit, error register, detail of every EMCY the node sent), the node's final
     counters and faults, the rig's record (``rig``) and the node itself (``node``).
     """
-    rig_config = _core.load_rig(str(rig_path))
+    rig_config = _core.load_rig(str(rig_path), list(scenario_overrides))
     period = float(rig_config.can_map()["bus"]["sync_period_s"])
     ticks = int(round(duration_s / period))
     schedule = _reset_schedule(resets, period)
-    failing = {max(0, math.ceil(t / period - 1e-9)) for t in transport_failures}
+    failing = {_tick_of(t, period) for t in transport_failures}
+    read_failing = {_tick_of(t, period) for t in read_failures}
+    jumps: dict[int, int] = {}
+    for t, n in stalls:
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"a stall is a whole number of periods >= 1, got {n!r}")
+        jumps[_tick_of(t, period)] = jumps.get(_tick_of(t, period), 0) + n
     controller_id = int(rig_config.can_map()["bus"]["controller_node_id"])
     valve_rpdo_id = int(rig_config.can_map()["valve"]["rpdo_cob_id"])
     channel = f"ehservo-can-loop-{os.getpid()}-{next(_channels)}"
@@ -104,14 +125,18 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
             node.receive(frame_from_message(msg), t)
 
     try:
-        with SimulatedRig(rig_config, rig_bus, log=log, devices=devices, eds_dir=eds_dir) as rig:
-            for f in faults:
-                rig.add_fault(f)
+        with SimulatedRig(rig_config, rig_bus, log=log, devices=devices, eds_dir=eds_dir, faults=faults,
+                          start_position_m=start_position_m) as rig:
+            ahead = 0
             for k in range(ticks):
-                t = k * period
+                ahead += jumps.get(k, 0)
+                t = (k + ahead) * period
                 if schedule.get(k) == "before_receive":
                     node.reset_faults(t)
-                receive_pending(t)
+                if k in read_failing:
+                    node.read_failed()
+                else:
+                    receive_pending(t)
                 if schedule.get(k) == "before_tick":
                     node.reset_faults(t)
                 frames = node.tick(t)
@@ -123,14 +148,15 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
                         controller_bus.send(message_from_frame(frame), timeout=0)
                         sent += 1
                     except can.CanError:
-                        node.transport_failed()
+                        node.write_failed()
                     if frame.id == valve_rpdo_id:
                         data = frame.data
                         control_words[k] = int.from_bytes(data[0:2], "little")
                         setpoints[k] = int.from_bytes(data[2:4], "little", signed=True)
                     elif frame.id == 0x080 + controller_id:
                         data = frame.data
-                        emcy.append((k, t, int.from_bytes(data[0:2], "little"), data[3]))
+                        emcy.append((k, t, int.from_bytes(data[0:2], "little"), data[3], data[2],
+                                     int.from_bytes(data[4:8], "little")))
                 processed = rig.poll(0)
                 if processed != sent:
                     raise RuntimeError(f"the virtual bus did not deliver synchronously: the node sent "
@@ -150,7 +176,8 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
 
     x1d, x1 = column("x1d_m"), column("x1_m")
     return {
-        "t": np.arange(ticks) * period,
+        "t": np.arange(ticks) * period,  # rig time; the node's is t_node
+        "t_node": np.array([s["t_s"] for s in samples]),
         "t_run": column("t_run_s"),
         "x1d": x1d,
         "x1": x1,

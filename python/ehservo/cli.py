@@ -351,8 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--duration of rig time has passed or SIGINT/SIGTERM. Fault SPECs (T, T2 rig times in s; "
                         "DEVICE valve, position_sensor, pressure_p1 or pressure_p2): drop-heartbeat:DEVICE@T[..T2], "
                         "freeze:DEVICE@T[..T2], garbage[:COUNT[,SEED]]@T, valve-fault@T, "
-                        "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], bus-off@T, bus-error@T "
-                        "(the last two on the virtual interface only).")
+                        "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], reboot:DEVICE@T, "
+                        "power-on:DEVICE@T (switched off until T), emcy:DEVICE=CODE@T, bus-off@T, error-passive@T, "
+                        "bus-error@T (the last three on the virtual interface only).")
     rg.add_argument("--config", required=True, metavar="FILE", help="rig file, e.g. firmware_config/rig/rig.toml")
     rg.add_argument("--can", metavar="IFACE", help="CAN channel, e.g. vcan0 (default: the rig file's can_interface)")
     rg.add_argument("--interface", default="socketcan", choices=["socketcan", "virtual"],

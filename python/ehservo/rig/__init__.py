@@ -19,7 +19,7 @@ from ehservo.rig.devices import DEVICES, SIGNALS
 from ehservo.rig.eds import check_device_eds, check_eds, eds_path
 from ehservo.rig.errors import FaultSpecError, RigConfigError, RigError
 from ehservo.rig.faults import FAULT_KINDS, FAULT_SPEC_HELP, FaultSchedule, FaultSpec, parse_fault
-from ehservo.rig.network import ERROR_BUS_ERROR, ERROR_BUS_OFF
+from ehservo.rig.network import ERROR_BUS_ERROR, ERROR_BUS_OFF, ERROR_CONTROLLER
 from ehservo.rig.simulated_rig import RigRecord, SimulatedRig
 from ehservo.rig.valve import ValveDsm, ValveState
 
@@ -27,6 +27,7 @@ __all__ = [
     "DEVICES",
     "ERROR_BUS_ERROR",
     "ERROR_BUS_OFF",
+    "ERROR_CONTROLLER",
     "FAULT_KINDS",
     "FAULT_SPEC_HELP",
     "SIGNALS",

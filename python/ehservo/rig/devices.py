@@ -130,6 +130,7 @@ class Device:
         self.tpdo = node.tpdo[1]
         self.syncs_since_heartbeat = 0
         self.nmt_state = node.nmt.state
+        self.powered = False  # on the bus: the rig switches it on (at once, or at its power-on fault)
 
     @property
     def operational(self) -> bool:

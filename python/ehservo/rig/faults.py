@@ -15,14 +15,23 @@ import can
 
 from ehservo.rig.devices import DEVICES, SIGNALS, check_device, encode
 from ehservo.rig.errors import FaultSpecError, RigError
-from ehservo.rig.network import ERROR_BUS_ERROR, ERROR_BUS_OFF, NMT_COB_ID, SYNC_COB_ID
+from ehservo.rig.network import (
+    ERROR_BUS_ERROR,
+    ERROR_BUS_OFF,
+    ERROR_CONTROLLER,
+    ERROR_RX_PASSIVE,
+    ERROR_TX_PASSIVE,
+    NMT_COB_ID,
+    SYNC_COB_ID,
+)
 
 FAULT_KINDS = ("drop-heartbeat", "freeze", "garbage", "valve-fault", "implausible", "valve-not-ready",
-               "bus-off", "bus-error")
+               "reboot", "power-on", "emcy", "bus-off", "error-passive", "bus-error")
 
 FAULT_SPEC_HELP = (
     "drop-heartbeat:DEVICE@T[..T2], freeze:DEVICE@T[..T2], garbage[:COUNT[,SEED]]@T, valve-fault@T, "
-    "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], bus-off@T, bus-error@T "
+    "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], reboot:DEVICE@T, power-on:DEVICE@T, "
+    "emcy:DEVICE=CODE@T, bus-off@T, error-passive@T, bus-error@T "
     f"(DEVICE one of {', '.join(DEVICES)}; T rig time in s)")
 
 
@@ -35,7 +44,7 @@ class FaultSpec:
     until_s: Optional[float] = None
     device: Optional[str] = None
     signal: Optional[str] = None
-    value: Optional[float] = None
+    value: Optional[float] = None  # implausible: the value; emcy: the error code
     count: int = 16
     seed: int = 0
 
@@ -66,7 +75,7 @@ def parse_fault(spec: str) -> FaultSpec:
     windowed = kind in ("drop-heartbeat", "freeze", "implausible", "valve-not-ready")
     if until_s is not None and not windowed:
         raise FaultSpecError(f"bad fault '{spec}': {kind} happens at one time, it takes no '..END'")
-    if kind in ("drop-heartbeat", "freeze"):
+    if kind in ("drop-heartbeat", "freeze", "reboot", "power-on"):
         if arg not in DEVICES:
             raise FaultSpecError(f"bad fault '{spec}': {kind} needs a device, one of {', '.join(DEVICES)}")
         return FaultSpec(kind, at_s, until_s, device=arg)
@@ -85,6 +94,18 @@ def parse_fault(spec: str) -> FaultSpec:
             raise FaultSpecError(f"bad fault '{spec}': {device} has no signal '{signal_name}' "
                                  f"(it has {', '.join(SIGNALS[device])})")
         return FaultSpec(kind, at_s, until_s, device=device, signal=signal_name, value=value)
+    if kind == "emcy":
+        device, eq, code_text = arg.partition("=")
+        if device not in DEVICES or not eq:
+            raise FaultSpecError(f"bad fault '{spec}': expected emcy:DEVICE=CODE@T with DEVICE one of "
+                                 f"{', '.join(DEVICES)}")
+        try:
+            code = int(code_text, 0)
+        except ValueError:
+            raise FaultSpecError(f"bad fault '{spec}': '{code_text}' is not an error code (e.g. 0x5000)") from None
+        if not 0 <= code <= 0xFFFF:
+            raise FaultSpecError(f"bad fault '{spec}': an EMCY error code is 16 bits, got {code_text}")
+        return FaultSpec(kind, at_s, device=device, value=code)
     if kind == "garbage":
         count, seed = 16, 0
         if arg:
@@ -121,6 +142,8 @@ class FaultSchedule:
         self._implausible: dict[tuple[str, str], list[tuple[_Window, Any]]] = {}
         self._not_ready: list[_Window] = []
         self._events: dict[int, list] = {}
+        self._power_on: dict[str, int] = {}
+        self.booted = False  # set by the rig once its devices are up: power-on is then too late
 
     # -- what the rig asks at SYNC k ------------------------------------------------
 
@@ -141,8 +164,13 @@ class FaultSchedule:
         return raw
 
     def events(self, k: int) -> tuple:
-        """The one-off events at SYNC k: ("valve-fault",), ("garbage", count, seed), ("error-frame", class)."""
+        """The one-off events at SYNC k: ("valve-fault",), ("garbage", count, seed), ("error-frame", class, data1),
+        ("reboot", device), ("emcy", device, code)."""
         return tuple(self._events.get(k, ()))
+
+    def power_on_sync(self, device: str) -> int:
+        """The SYNC at which `device` is switched on (0: with the rig)."""
+        return self._power_on.get(device, 0)
 
     # -- scheduling -------------------------------------------------------------------
 
@@ -199,12 +227,35 @@ class FaultSchedule:
             raise RigError(f"count must be >= 1, got {count}")
         self._events.setdefault(self._sync_at(at_s), []).append(("garbage", int(count), int(seed)))
 
-    def error_frame(self, at_s: float, error_class: int = ERROR_BUS_OFF) -> None:
-        """At at_s an error frame (SocketCAN error class, 0x040 bus-off, 0x080 bus error) goes on the bus.
+    def error_frame(self, at_s: float, error_class: int = ERROR_BUS_OFF, data1: int = 0) -> None:
+        """At at_s an error frame goes on the bus: a SocketCAN error class (0x040 bus-off, 0x080 bus error,
+        0x004 controller problem with its state in data[1], e.g. 0x30 error-passive).
 
         For the virtual bus, where it reaches every other Bus object; on SocketCAN
         error frames come from the CAN controller, not from another node."""
-        self._events.setdefault(self._sync_at(at_s), []).append(("error-frame", int(error_class)))
+        self._events.setdefault(self._sync_at(at_s), []).append(("error-frame", int(error_class), int(data1)))
+
+    def reboot(self, device: str, at_s: float) -> None:
+        """At at_s `device` resets as after a power cycle: boot-up message, PRE-OPERATIONAL, its object
+        dictionary back to the EDS defaults (and the valve's DSM to INIT)."""
+        check_device(device)
+        self._events.setdefault(self._sync_at(at_s), []).append(("reboot", device))
+
+    def power_on(self, device: str, at_s: float) -> None:
+        """`device` is switched off until at_s (it sends and answers nothing), then boots: a device that
+        comes up after the controller. Only before the rig is built (``SimulatedRig(..., faults=...)``)."""
+        check_device(device)
+        if self.booted:
+            raise RigError("power-on must be given when the rig is built (SimulatedRig(faults=...)): "
+                           "its devices have booted already")
+        self._power_on[device] = self._sync_at(at_s)
+
+    def emcy(self, device: str, at_s: float, code: int) -> None:
+        """At at_s `device` sends an EMCY with error code `code` (and its error register's generic bit)."""
+        check_device(device)
+        if not 0 <= int(code) <= 0xFFFF:
+            raise RigError(f"an EMCY error code is 16 bits, got {code}")
+        self._events.setdefault(self._sync_at(at_s), []).append(("emcy", device, int(code)))
 
     def add(self, fault: str | FaultSpec) -> None:
         """Schedules a fault given as a spec string (parse_fault) or a FaultSpec."""
@@ -219,10 +270,18 @@ class FaultSchedule:
             self.valve_fault(f.at_s)
         elif f.kind == "valve-not-ready":
             self.valve_not_ready(f.at_s, until_s=f.until_s)
+        elif f.kind == "reboot":
+            self.reboot(f.device, f.at_s)
+        elif f.kind == "power-on":
+            self.power_on(f.device, f.at_s)
+        elif f.kind == "emcy":
+            self.emcy(f.device, f.at_s, int(f.value))
         elif f.kind == "garbage":
             self.garbage(f.at_s, f.count, f.seed)
         elif f.kind == "bus-off":
             self.error_frame(f.at_s, ERROR_BUS_OFF)
+        elif f.kind == "error-passive":
+            self.error_frame(f.at_s, ERROR_CONTROLLER, ERROR_RX_PASSIVE | ERROR_TX_PASSIVE)
         elif f.kind == "bus-error":
             self.error_frame(f.at_s, ERROR_BUS_ERROR)
         else:  # pragma: no cover - parse_fault knows every kind

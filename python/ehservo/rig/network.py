@@ -13,7 +13,9 @@ from ehservo.rig.devices import Device
 from ehservo.rig.errors import RigError
 
 SYNC_COB_ID, NMT_COB_ID = 0x080, 0x000
-ERROR_BUS_OFF, ERROR_BUS_ERROR = 0x040, 0x080  # SocketCAN error classes (linux/can/error.h)
+# SocketCAN error classes (linux/can/error.h), and a controller problem's data[1] bits
+ERROR_CONTROLLER, ERROR_BUS_OFF, ERROR_BUS_ERROR = 0x004, 0x040, 0x080
+ERROR_RX_PASSIVE, ERROR_TX_PASSIVE = 0x10, 0x20
 
 
 class RigNetwork(canopen.Network):

@@ -105,12 +105,17 @@ class SimulatedRig:
     .asc or .blf path that gets every frame the rig receives and sends, stamped
     with rig time; closed by ``close()``. devices: the devices to simulate (leave
     one out for "a device that never speaks"). eds_dir: where the EDS files are
-    (default: beside rig.toml). Building checks every EDS against rig.toml
-    (RigConfigError) and boots the devices (their boot-up messages go out).
+    (default: beside rig.toml). faults: scheduled as add_fault does, before the
+    devices boot (so ``power-on:DEVICE@T`` can keep one off). Building checks
+    every EDS against rig.toml (RigConfigError) and boots the devices that are
+    on (their boot-up messages go out). start_position_m: where the piston stands
+    when the rig starts (default: the scenario's initial_state.position_m); a
+    machine starts wherever it was left, the controller must cope.
     """
 
     def __init__(self, rig_config, bus: can.BusABC, *, log: Optional[str | Path] = None,
-                 devices: Iterable[str] = DEVICES, eds_dir: Optional[str | Path] = None):
+                 devices: Iterable[str] = DEVICES, eds_dir: Optional[str | Path] = None,
+                 faults: Iterable[str | FaultSpec] = (), start_position_m: Optional[float] = None):
         devices = tuple(devices)
         for d in devices:
             if d not in DEVICES:
@@ -122,7 +127,10 @@ class SimulatedRig:
         scenario = rig_config.scenario.to_dict()
         self.plant = _core.AsymmetricCylinder(rig_config.scenario)
         init = scenario["initial_state"]
-        self.state = np.array([init["position_m"], init["velocity_m_s"], init["p1_pa"], init["p2_pa"], 0.0, 0.0])
+        x0 = init["position_m"] if start_position_m is None else float(start_position_m)
+        if not np.isfinite(x0):
+            raise RigError(f"start_position_m must be finite, got {start_position_m!r}")
+        self.state = np.array([x0, init["velocity_m_s"], init["p1_pa"], init["p2_pa"], 0.0, 0.0])
         self.substeps = int(scenario["simulation"]["plant_substeps"])
         self.full_scale = float(self.can_map["valve"]["full_scale_command"])
         self.record = RigRecord()
@@ -144,28 +152,24 @@ class SimulatedRig:
             raise RigConfigError(problems)
 
         self.faults = FaultSchedule(self.can_map, self.period_s)
+        for f in faults:
+            self.faults.add(f)
         self._dsm = ValveDsm()
         self._valve_rpdo: Optional[list[tuple[int, int, bytes]]] = None
 
         self._log = open_log(log) if log is not None else None
-        for name, dev in self.devices.items():
-            self.network[dev.node.id] = dev.node  # subscribes its NMT slave and SDO server
-            dev.node.tpdo.read(from_od=True)
-            dev.node.rpdo.read(from_od=True)  # subscribes the enabled RPDOs
+        for name in self.devices:
             self.record.heartbeats[name] = []
             self.record.tpdos[name] = 0
-        if "valve" in self.devices:
-            self.devices["valve"].node.rpdo[1].add_callback(self._on_valve_rpdo)
-        # After the nodes' own NMT handlers: sees each state change they made.
-        self.network.subscribe(NMT_COB_ID, self._after_nmt)
+        self._controller_id = int(self.can_map["bus"]["controller_node_id"])
         self.network.subscribe(SYNC_COB_ID, self._on_sync)
-        controller = int(self.can_map["bus"]["controller_node_id"])
-        self.network.subscribe(0x700 + controller, self._on_controller_heartbeat)
-        for emcy_id in emcy_cob_ids(controller, self.devices.values()):
+        self.network.subscribe(0x700 + self._controller_id, self._on_controller_heartbeat)
+        for emcy_id in emcy_cob_ids(self._controller_id, self.devices.values()):
             self.network.subscribe(emcy_id, self._on_emcy)
-        self._consumed = consumed_dlcs(self.devices.values(), controller)
         for dev in self.devices.values():
-            self._boot(dev)
+            if self.faults.power_on_sync(dev.name) == 0:
+                self._power_on(dev)
+        self.faults.booted = True
 
     # -- time, stop, log ---------------------------------------------------------
 
@@ -281,6 +285,28 @@ class SimulatedRig:
             self._valve_rpdo = None
             self._write_valve_status()
 
+    def _power_on(self, dev: Device) -> None:
+        """The device joins the bus (its NMT slave, SDO server and PDOs answer from now on) and boots."""
+        dev.powered = True
+        self.network[dev.node.id] = dev.node  # subscribes its NMT slave and SDO server
+        dev.node.tpdo.read(from_od=True)
+        dev.node.rpdo.read(from_od=True)  # subscribes the enabled RPDOs
+        if dev.name == "valve":
+            dev.node.rpdo[1].add_callback(self._on_valve_rpdo)
+        # Last, after the nodes' own NMT handlers: sees each state change they made.
+        handlers = self.network.subscribers.setdefault(NMT_COB_ID, [])
+        if self._after_nmt in handlers:
+            handlers.remove(self._after_nmt)
+        handlers.append(self._after_nmt)
+        self._consumed = consumed_dlcs([d for d in self.devices.values() if d.powered], self._controller_id)
+        self._boot(dev)
+
+    def _reboot(self, dev: Device) -> None:
+        """A power cycle: the object dictionary back to the EDS defaults, then boot."""
+        dev.node.data_store.clear()
+        dev.node.tpdo.read(from_od=True)
+        self._boot(dev)
+
     def _after_nmt(self, cob_id: int, data: bytes, timestamp: float) -> None:
         command = data[0]
         for dev in self.devices.values():
@@ -382,16 +408,29 @@ class SimulatedRig:
     def _on_sync(self, cob_id: int, data: bytes, timestamp: float) -> None:
         k = self._syncs
         t = self.t_s
-        u = self._valve_sync(k) if "valve" in self.devices else 0.0
+        for dev in self.devices.values():
+            if not dev.powered and self.faults.power_on_sync(dev.name) == k:
+                self._power_on(dev)
+        for event in self.faults.events(k):
+            if event[0] == "reboot" and self.devices.get(event[1]) is not None and self.devices[event[1]].powered:
+                self._reboot(self.devices[event[1]])
+            elif event[0] == "emcy" and event[1] in self.devices and self.devices[event[1]].powered:
+                self._emcy(self.devices[event[1]], event[2], 0x01)
+        valve = self.devices.get("valve")
+        u = self._valve_sync(k) if valve is not None and valve.powered else 0.0
         x, v, p1, p2 = (float(s) for s in self.state[:4])
         signals = {"position_sensor": {"position": x, "velocity": v},
                    "pressure_p1": {"pressure": p1}, "pressure_p2": {"pressure": p2}}
         for dev in self.devices.values():
+            if not dev.powered:
+                continue
             if dev.name != "valve":
                 self._sample(dev, k, signals[dev.name])
             if dev.operational:
                 self._transmit_tpdo(dev, k)
         for dev in self.devices.values():
+            if not dev.powered:
+                continue
             every = self._heartbeat_syncs(dev)
             dev.syncs_since_heartbeat += 1
             if every and dev.syncs_since_heartbeat >= every:
@@ -400,7 +439,8 @@ class SimulatedRig:
             if event[0] == "garbage":
                 self._send_garbage(*event[1:])
             elif event[0] == "error-frame":
-                self._send(can.Message(arbitration_id=event[1], is_error_frame=True, dlc=8, data=bytes(8)))
+                self._send(can.Message(arbitration_id=event[1], is_error_frame=True, dlc=8,
+                                       data=bytes([0, event[2], 0, 0, 0, 0, 0, 0])))
                 self.record.error_frames.append((t, event[1]))
         self.record.trace.append((t, x, u))
         self.record.valve_states.append(self._dsm.state.name)

@@ -19,9 +19,14 @@ struct CanFrame {
 
 // Error classes of a SocketCAN error frame (linux/can/error.h), as carried
 // in CanFrame::id when `error` is set.
+inline constexpr std::uint32_t kCanErrorControllerProblem = 0x004U;  // details in data[1]
+inline constexpr std::uint32_t kCanErrorProtocol = 0x008U;
 inline constexpr std::uint32_t kCanErrorBusOff = 0x040U;
-inline constexpr std::uint32_t kCanErrorControllerProblem = 0x004U;
 inline constexpr std::uint32_t kCanErrorBusError = 0x080U;
+inline constexpr std::uint32_t kCanErrorRestarted = 0x100U;  // the controller left bus-off
+// data[1] of a controller problem: the controller's error state.
+inline constexpr std::uint8_t kCanErrorRxWarning = 0x04U, kCanErrorTxWarning = 0x08U;
+inline constexpr std::uint8_t kCanErrorRxPassive = 0x10U, kCanErrorTxPassive = 0x20U;
 
 template <std::size_t N>
 class FrameList {

@@ -1,11 +1,15 @@
 // The CANopen network of the rig: node ids, COB-IDs, PDO layouts, scalings,
-// the SYNC period and the fault thresholds. Plain data with one visit() each
-// (loaded and validated by config/rig_file.hpp, firmware_config/rig/rig.toml).
+// the SYNC period, the fault thresholds and how the node starts the axis.
+// Plain data with one visit() each (loaded and validated by
+// config/rig_file.hpp, firmware_config/rig/rig.toml).
 #pragma once
 
 #include <cmath>
 #include <cstdint>
 
+#include "ehservo/can/can_frame.hpp"
+#include "ehservo/can/canopen.hpp"
+#include "ehservo/control/trajectory_approach.hpp"
 #include "ehservo/types.hpp"
 
 namespace ehservo {
@@ -36,6 +40,17 @@ struct PdoSignal {
   }
 
   bool plausible(Scalar x) const noexcept { return std::isfinite(x) && x >= plausible_min && x <= plausible_max; }
+
+  // The value this signal carries in PDO `f`, in SI units.
+  Scalar decode(const CanFrame& f) const noexcept {
+    Scalar raw = 0;
+    switch (encoding) {
+      case SignalEncoding::kInt16: raw = canopen::get_i16(f, byte_offset); break;
+      case SignalEncoding::kInt32: raw = canopen::get_i32(f, byte_offset); break;
+      case SignalEncoding::kReal32: raw = canopen::get_real32(f, byte_offset); break;
+    }
+    return raw * scale + offset;
+  }
 };
 
 // Every device heartbeats at 0x700 + node_id and is started by NMT.
@@ -119,12 +134,32 @@ struct BusParams {
   }
 };
 
+// What the node watches while running, beyond timeouts and plausible ranges.
+struct SupervisionParams {
+  int read_error_limit = 3;                  // transport read errors in a row that latch a fault
+  Scalar spool_following_band = 0.1;         // |0x6301 − 0x6300| of the valve, as a share of full scale,
+  Scalar spool_following_time_s = 0.02;      // beyond the band this long latches a fault
+  Scalar position_following_band_m = 0.005;  // |x − r| of the piston,
+  Scalar position_following_time_s = 0.1;    // beyond the band this long latches a fault
+
+  template <class V>
+  void visit(V& v) {
+    v("read_error_limit", read_error_limit);
+    v("spool_following_band", spool_following_band);
+    v("spool_following_time_s", spool_following_time_s);
+    v("position_following_band_m", position_following_band_m);
+    v("position_following_time_s", position_following_time_s);
+  }
+};
+
 struct CanMap {
   BusParams bus;
   ValveParams valve;
   PositionSensorParams position_sensor;
   PressureSensorParams pressure_p1;
   PressureSensorParams pressure_p2;
+  SupervisionParams supervision;
+  ApproachParams approach;  // the move onto the trajectory at the first running tick
 
   template <class V>
   void visit(V& v) {
@@ -133,6 +168,8 @@ struct CanMap {
     v.section("position_sensor", position_sensor);
     v.section("pressure_p1", pressure_p1);
     v.section("pressure_p2", pressure_p2);
+    v.section("supervision", supervision);
+    v.section("approach", approach);
   }
 };
 

@@ -57,9 +57,19 @@ inline CanFrame heartbeat(std::uint8_t node, NmtState state) noexcept {
   return f;
 }
 
-// EMCY (CiA 301 §7.2.7): error code, error register, 5 manufacturer bytes.
-inline CanFrame emcy(std::uint8_t node, std::uint16_t error_code, std::uint8_t error_register,
-                     std::uint8_t vendor0, std::uint8_t vendor1) noexcept {
+// EMCY (CiA 301 §7.2.7): error code, error register (object 0x1001), 5
+// manufacturer bytes (here: one byte, then a little-endian 32-bit detail).
+// Code 0x0000 is the error reset: no error is active any more.
+inline constexpr std::uint16_t kEmcyErrorReset = 0x0000;
+
+// Error register bits (object 0x1001).
+inline constexpr std::uint8_t kErrorRegisterGeneric = 0x01;
+inline constexpr std::uint8_t kErrorRegisterCommunication = 0x10;
+inline constexpr std::uint8_t kErrorRegisterProfile = 0x20;
+inline constexpr std::uint8_t kErrorRegisterManufacturer = 0x80;
+
+inline CanFrame emcy(std::uint8_t node, std::uint16_t error_code, std::uint8_t error_register, std::uint8_t vendor0,
+                     std::uint32_t detail) noexcept {
   CanFrame f;
   f.id = emcy_cob_id(node);
   f.dlc = 8;
@@ -67,7 +77,7 @@ inline CanFrame emcy(std::uint8_t node, std::uint16_t error_code, std::uint8_t e
   f.data[1] = static_cast<std::uint8_t>(error_code >> 8);
   f.data[2] = error_register;
   f.data[3] = vendor0;
-  f.data[4] = vendor1;
+  for (int i = 0; i < 4; ++i) f.data[4 + i] = static_cast<std::uint8_t>(detail >> (8 * i));
   return f;
 }
 

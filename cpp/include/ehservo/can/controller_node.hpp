@@ -5,31 +5,35 @@
 // nothing and never throw: the node can run in the real-time loop, in the
 // in-process tests and under a fuzzer alike.
 //
-// Sequence. tick 0 sends NMT "start all". While enabling, each tick walks the
-// valve's CiA 408 state machine up one step (DISABLED → HOLD → ACTIVE) as its
-// status word confirms the last, resetting a valve fault with a rising edge
-// of R. The node runs only once the valve is ACTIVE and every device has sent
-// a PDO since enabling began; then each tick it computes u from the newest
-// sensor TPDOs, sends the valve RPDO, then SYNC (so the rig applies u on that
-// SYNC and answers with the next samples).
+// Sequence. The first tick sends the node's boot-up message and NMT start to
+// each device by its node id (a reset starts over from here, without the
+// boot-up message). While enabling, a device whose heartbeat says
+// it is not OPERATIONAL (it booted late, or dropped out) gets NMT start
+// again; each tick walks the valve's CiA 408 state machine up one step
+// (DISABLED → HOLD → ACTIVE) as its status word confirms the last, resetting
+// a valve fault with a rising edge of R. The node runs once every device is
+// OPERATIONAL, the valve ACTIVE and every device has sent a PDO since
+// enabling began; then each tick it computes u from the newest sensor TPDOs,
+// sends the valve RPDO, then SYNC (so the rig applies u on that SYNC and
+// answers with the next samples). Its heartbeat carries its own NMT state:
+// boot-up once, then OPERATIONAL (it sends PDOs from the first tick on).
 //
 // Time. The samples a tick acts on were taken at the SYNC before it, one
 // period earlier; NodeSample::t_run, the controller's time and the reference
 // are of that instant, so measurement and x1d pair up as in the simulator with
 // input_delay_periods = 1. The trajectory's t = 0 is the sample before the
-// first running tick.
+// first running tick, and the reference starts where the piston was measured
+// then (TrajectoryApproach), so e(0) = 0 wherever the cylinder stands.
 //
-// Faults latch until reset_faults(): a heartbeat missing past its timeout
-// (timers armed at start, so a device that never speaks is caught), device
-// data older than stale_sync_periods SYNCs, a value out of its plausible range
-// or NaN, the valve leaving ACTIVE or reporting a fault state while running,
-// an undecodable valve status, a CAN error frame or bus-off, a frame the
-// transport could not send, and the valve not running within
-// enable_timeout_s. From the tick a fault latches on, the node sends the safe
-// state every tick, first in the tick's frames: spool setpoint 0 with the
-// control word DISABLED. Each fault is reported once by EMCY (in the next
-// ticks if more faults latch at once than a tick has room for) and counted.
-// Malformed or unknown frames are counted and ignored. A reset starts over
+// Faults (kNodeFaults) latch in the tick they are seen, whether the frame that
+// shows one arrives before the first tick or later, and stay latched until
+// reset_faults(); start() does not clear them. From the tick a fault latches
+// on, the node sends the safe state every tick, first in the tick's frames:
+// spool setpoint 0 with the control word DISABLED. Each fault is reported once
+// by EMCY with its CiA 301 code and the node's error register (in the next
+// ticks if more latch at once than a tick has room for) and counted; a reset
+// sends the error-reset EMCY (0x0000). Malformed or unknown frames and error
+// frames below error-passive are counted and ignored. A reset starts over
 // from NMT start, forgetting every received value.
 #pragma once
 
@@ -44,52 +48,90 @@
 #include "ehservo/control/controller_diagnostics.hpp"
 #include "ehservo/control/cylinder_model.hpp"
 #include "ehservo/control/reference_trajectory.hpp"
+#include "ehservo/control/trajectory_approach.hpp"
 
 namespace ehservo {
 
 enum class NodePhase : std::uint8_t { kStartup, kEnabling, kRunning, kSafe };
 
-// One bit per fault; `faults` keeps every fault latched since the last reset.
-enum NodeFault : std::uint32_t {
-  kFaultHeartbeatValve = 1u << 0,
-  kFaultHeartbeatPosition = 1u << 1,
-  kFaultHeartbeatP1 = 1u << 2,
-  kFaultHeartbeatP2 = 1u << 3,
-  kFaultStaleValve = 1u << 4,
-  kFaultStalePosition = 1u << 5,
-  kFaultStaleP1 = 1u << 6,
-  kFaultStaleP2 = 1u << 7,
-  kFaultImplausiblePosition = 1u << 8,
-  kFaultImplausibleVelocity = 1u << 9,
-  kFaultImplausibleP1 = 1u << 10,
-  kFaultImplausibleP2 = 1u << 11,
-  kFaultImplausibleSpool = 1u << 12,
-  kFaultValveReported = 1u << 13,
-  kFaultBusError = 1u << 14,
-  kFaultBusOff = 1u << 15,
-  kFaultEnableTimeout = 1u << 16,
-  kFaultValveNotActive = 1u << 17,  // left ACTIVE while running, or an undecodable status word
-  kFaultTransport = 1u << 18,       // a frame could not be sent
+// The rig's devices, in the order of every per-device fault below.
+enum NodeDevice : int { kDeviceValve, kDevicePosition, kDeviceP1, kDeviceP2, kNodeDeviceCount };
+
+// The faults, by bit position in NodeFaultMask. Per-device faults are
+// <first> + NodeDevice.
+enum NodeFault : int {
+  kFaultHeartbeat = 0,          // a heartbeat missing past its timeout (timers armed at start)
+  kFaultStale = 4,              // running: device data older than stale_sync_periods SYNCs
+  kFaultNotOperational = 8,     // running: the device's heartbeat says it left OPERATIONAL
+  kFaultDeviceEmcy = 12,        // the device sent an EMCY with an error (its code is the detail)
+  kFaultImplausiblePosition = 16,  // a value out of its plausible range, or NaN
+  kFaultImplausibleVelocity,
+  kFaultImplausibleP1,
+  kFaultImplausibleP2,
+  kFaultImplausibleSpool,
+  kFaultValveReported,          // running: the valve's status word is a fault state
+  kFaultValveNotActive,         // running: the valve left ACTIVE; or an undecodable status word
+  kFaultErrorPassive,           // the CAN controller went error-passive
+  kFaultBusOff,                 // the CAN controller went bus-off
+  kFaultEnableTimeout,          // not running within enable_timeout_s of NMT start
+  kFaultTransportWrite,         // a frame could not be sent
+  kFaultTransportRead,          // read_error_limit transport read errors in a row
+  kFaultCommandNotFinite,       // the controller's u is NaN or infinite
+  kFaultStall,                  // a tick later than stale_sync_periods periods (detail: periods)
+  kFaultSpoolFollowing,         // the spool off its setpoint beyond the band for the time
+  kFaultPositionFollowing,      // the piston off its reference beyond the band for the time
+  kNodeFaultCount
 };
-inline constexpr int kNodeFaultCount = 19;
+using NodeFaultMask = std::uint64_t;
+inline constexpr NodeFaultMask fault_bit(int fault) noexcept { return NodeFaultMask{1} << fault; }
 
-inline constexpr const char* kNodeFaultNames[kNodeFaultCount] = {
-    "heartbeat_valve",      "heartbeat_position",   "heartbeat_p1",    "heartbeat_p2",     "stale_valve",
-    "stale_position",       "stale_p1",             "stale_p2",        "implausible_position",
-    "implausible_velocity", "implausible_p1",       "implausible_p2",  "implausible_spool",
-    "valve_fault",          "bus_error",            "bus_off",         "enable_timeout",   "valve_not_active",
-    "transport"};
+struct NodeFaultInfo {
+  const char* name;
+  std::uint16_t emcy_code;       // CiA 301 table 21
+  std::uint8_t error_register;   // its bits of object 0x1001 (generic set with any)
+};
 
-// EMCY error codes (CiA 301 table 21) of each fault, by bit.
-inline constexpr std::uint16_t kNodeFaultEmcyCodes[kNodeFaultCount] = {
-    0x8130, 0x8130, 0x8130, 0x8130,  // heartbeat error
-    0x8100, 0x8100, 0x8100, 0x8100,  // communication: data not refreshed
-    0xFF01, 0xFF01, 0xFF01, 0xFF01, 0xFF01,  // manufacturer: implausible value
-    0xFF02,                          // manufacturer: valve fault state
-    0x8120, 0x8140,                  // CAN error passive / bus-off
-    0xFF03,                          // manufacturer: enable timeout
-    0xFF02,                          // manufacturer: valve state
-    0x8110};                         // CAN overrun: a frame was not sent
+namespace detail {
+inline constexpr std::uint8_t kRegComm = canopen::kErrorRegisterGeneric | canopen::kErrorRegisterCommunication;
+inline constexpr std::uint8_t kRegProfile = canopen::kErrorRegisterGeneric | canopen::kErrorRegisterProfile;
+inline constexpr std::uint8_t kRegVendor = canopen::kErrorRegisterGeneric | canopen::kErrorRegisterManufacturer;
+inline constexpr std::uint8_t kRegGeneric = canopen::kErrorRegisterGeneric;
+}  // namespace detail
+
+inline constexpr NodeFaultInfo kNodeFaults[kNodeFaultCount] = {
+    {"heartbeat_valve", 0x8130, detail::kRegComm},  // heartbeat error
+    {"heartbeat_position", 0x8130, detail::kRegComm},
+    {"heartbeat_p1", 0x8130, detail::kRegComm},
+    {"heartbeat_p2", 0x8130, detail::kRegComm},
+    {"stale_valve", 0x8250, detail::kRegComm},  // RPDO timeout
+    {"stale_position", 0x8250, detail::kRegComm},
+    {"stale_p1", 0x8250, detail::kRegComm},
+    {"stale_p2", 0x8250, detail::kRegComm},
+    {"not_operational_valve", 0x8130, detail::kRegComm},  // heartbeat error: the wrong NMT state
+    {"not_operational_position", 0x8130, detail::kRegComm},
+    {"not_operational_p1", 0x8130, detail::kRegComm},
+    {"not_operational_p2", 0x8130, detail::kRegComm},
+    {"device_emcy_valve", 0xFF10, detail::kRegVendor},  // manufacturer: a device reported an error
+    {"device_emcy_position", 0xFF10, detail::kRegVendor},
+    {"device_emcy_p1", 0xFF10, detail::kRegVendor},
+    {"device_emcy_p2", 0xFF10, detail::kRegVendor},
+    {"implausible_position", 0xFF01, detail::kRegVendor},  // manufacturer: implausible value
+    {"implausible_velocity", 0xFF01, detail::kRegVendor},
+    {"implausible_p1", 0xFF01, detail::kRegVendor},
+    {"implausible_p2", 0xFF01, detail::kRegVendor},
+    {"implausible_spool", 0xFF01, detail::kRegVendor},
+    {"valve_fault", 0xFF02, detail::kRegProfile},  // manufacturer: the valve's CiA 408 state
+    {"valve_not_active", 0xFF02, detail::kRegProfile},
+    {"error_passive", 0x8120, detail::kRegComm},  // CAN in error passive mode
+    {"bus_off", 0x8140, detail::kRegComm},        // recovered from bus-off (sent once it can be)
+    {"enable_timeout", 0xFF03, detail::kRegVendor},
+    {"transport_write", 0x8110, detail::kRegComm},  // CAN overrun: objects lost
+    {"transport_read", 0x8110, detail::kRegComm},
+    {"command_not_finite", 0x6100, detail::kRegGeneric},  // internal software
+    {"stall", 0x8110, detail::kRegComm},  // a loop overrun: what arrived across it is lost as data
+    {"spool_following", 0xFF04, detail::kRegProfile},
+    {"position_following", 0xFF05, detail::kRegVendor},
+};
 
 struct NodeCounters {
   std::uint64_t received = 0;
@@ -98,18 +140,24 @@ struct NodeCounters {
   std::uint64_t malformed = 0;    // a known COB-ID with the wrong DLC, or a remote frame
   std::uint64_t unknown = 0;      // a COB-ID the node does not consume
   std::uint64_t error_frames = 0;
-  std::uint64_t emcy_sent = 0;
+  std::uint64_t bus_errors = 0;   // error frames below error-passive: counted only
+  std::uint64_t discarded = 0;    // frames that arrived across a stall, never used
+  std::uint64_t device_emcy = 0;  // EMCYs received from the devices (error resets included)
+  std::uint64_t read_errors = 0;
+  std::uint64_t nmt_starts = 0;
+  std::uint64_t emcy_sent = 0;    // the node's own, error resets included
   std::uint64_t faults = 0;       // faults latched (each bit once until a reset)
   std::uint64_t syncs = 0;
   std::uint64_t resets = 0;
   std::uint32_t fault_counts[kNodeFaultCount] = {};
+  std::uint16_t device_emcy_code[kNodeDeviceCount] = {};  // the last error code each device sent
 };
 
 // What the node last did, for telemetry.
 struct NodeSample {
   Scalar t = 0;         // time of the tick, s
   Scalar t_run = 0;     // the trajectory's time of the samples acted on (one period before t)
-  Reference reference;
+  Reference reference;  // what the controller followed: x1d, blended from the start position
   Measurement measurement;
   Scalar u = 0;         // the command sent (0 unless running)
   Scalar spool_actual = 0;
@@ -130,11 +178,12 @@ class ControllerNode {
   ControllerNode(const CanMap& map, const TrajectoryParams& trajectory, Controller controller) noexcept
       : map_(map), trajectory_(trajectory), controller_(std::move(controller)) {}
 
-  // Arms every timer at t (the heartbeats included) and starts over.
+  // Arms every timer at t and begins from boot-up. Faults already latched
+  // stay latched: only reset_faults() clears them.
   void start(Scalar t) noexcept {
-    faults_ = 0;
-    unreported_ = 0;
-    last_heartbeat_sent_ = t - map_.bus.heartbeat_period_s;
+    last_heartbeat_sent_ = t;
+    nmt_state_ = canopen::NmtState::kBootUp;
+    booted_ = false;
     begin(t);
     started_ = true;
   }
@@ -142,58 +191,60 @@ class ControllerNode {
   // Consumes one received frame. Real-time: no allocation, no exception.
   void receive(const CanFrame& f, Scalar t) noexcept {
     ++counters_.received;
+    read_errors_in_a_row_ = 0;
     if (f.error) {
-      ++counters_.error_frames;
-      latch((f.id & kCanErrorBusOff) ? kFaultBusOff : kFaultBusError);
+      on_error_frame(f);
+      return;
+    }
+    if (stalled(t)) {  // buffered across the stall: not data of this period
+      ++counters_.discarded;
       return;
     }
     if (f.extended) {
       ++counters_.unknown;
       return;
     }
-    const int device = device_of_heartbeat(f.id);
+    const int device = device_of(f.id);
     if (device >= 0) {
-      if (!expect(f, 1)) return;
-      heartbeat_seen_[device] = t;
-      operational_[device] = f.data[0] == static_cast<std::uint8_t>(canopen::NmtState::kOperational);
-      return;
+      if (f.id == canopen::heartbeat_cob_id(node_id(device))) return on_heartbeat(device, f, t);
+      return on_device_emcy(device, f);
     }
     if (f.id == static_cast<std::uint32_t>(map_.valve.device.tpdo_cob_id)) {
       if (!expect(f, 4)) return;
       valve_ = cia408::decode_status(canopen::get_u16(f, 0));
       sample_.spool_actual = cia408::spool_value(canopen::get_i16(f, 2), map_.valve.full_scale_command);
-      refreshed(kValve);
+      refreshed(kDeviceValve);
       if (valve_ == cia408::ValveState::kUnknown) latch(kFaultValveNotActive);
       // While enabling a valve fault is what the R edge resets; running, any
       // state but ACTIVE means the valve no longer follows the setpoint.
       if (phase_ == NodePhase::kRunning && valve_ != cia408::ValveState::kActive)
         latch(cia408::is_fault(valve_) ? kFaultValveReported : kFaultValveNotActive);
-      if (std::abs(sample_.spool_actual) > map_.valve.plausible_spool_max * map_.valve.full_scale_command)
+      if (!(std::abs(sample_.spool_actual) <= map_.valve.plausible_spool_max * map_.valve.full_scale_command))
         latch(kFaultImplausibleSpool);
       return;
     }
     if (f.id == static_cast<std::uint32_t>(map_.position_sensor.device.tpdo_cob_id)) {
       if (!expect(f, map_.position_sensor.device.tpdo_dlc)) return;
-      const Scalar x = decode(map_.position_sensor.position, f), v = decode(map_.position_sensor.velocity, f);
+      const Scalar x = map_.position_sensor.position.decode(f), v = map_.position_sensor.velocity.decode(f);
       if (!map_.position_sensor.position.plausible(x)) latch(kFaultImplausiblePosition);
       if (!map_.position_sensor.velocity.plausible(v)) latch(kFaultImplausibleVelocity);
       y_.position_m = x;
       y_.velocity_m_s = v;
-      refreshed(kPosition);
+      refreshed(kDevicePosition);
       return;
     }
     if (f.id == static_cast<std::uint32_t>(map_.pressure_p1.device.tpdo_cob_id)) {
       if (!expect(f, map_.pressure_p1.device.tpdo_dlc)) return;
-      y_.p1_pa = decode(map_.pressure_p1.pressure, f);
+      y_.p1_pa = map_.pressure_p1.pressure.decode(f);
       if (!map_.pressure_p1.pressure.plausible(y_.p1_pa)) latch(kFaultImplausibleP1);
-      refreshed(kP1);
+      refreshed(kDeviceP1);
       return;
     }
     if (f.id == static_cast<std::uint32_t>(map_.pressure_p2.device.tpdo_cob_id)) {
       if (!expect(f, map_.pressure_p2.device.tpdo_dlc)) return;
-      y_.p2_pa = decode(map_.pressure_p2.pressure, f);
+      y_.p2_pa = map_.pressure_p2.pressure.decode(f);
       if (!map_.pressure_p2.pressure.plausible(y_.p2_pa)) latch(kFaultImplausibleP2);
-      refreshed(kP2);
+      refreshed(kDeviceP2);
       return;
     }
     ++counters_.unknown;
@@ -203,12 +254,22 @@ class ControllerNode {
   // eight. Real-time: no allocation, no exception.
   void tick(Scalar t, NodeFrames& out) noexcept {
     if (!started_) start(t);
+    stalled(t);
+    last_tick_ = t;
+    ticked_ = true;
     sample_.t = t;
     check_timeouts(t);
+    if (phase_ == NodePhase::kRunning) check_spool_following(t);
     if (faults_) phase_ = NodePhase::kSafe;
+    bool booted_now = false;
     switch (phase_) {
       case NodePhase::kStartup:
-        send(out, canopen::nmt(canopen::NmtCommand::kStart, 0));
+        if (!booted_) {  // once after start(), not after a reset
+          send(out, canopen::heartbeat(own_id(), canopen::NmtState::kBootUp));
+          booted_ = booted_now = true;
+        }
+        nmt_state_ = canopen::NmtState::kOperational;
+        start_pending_ = (1u << kNodeDeviceCount) - 1;  // NMT start to each device, below
         phase_ = NodePhase::kEnabling;
         enable_started_ = t;
         break;
@@ -222,56 +283,78 @@ class ControllerNode {
         safe_state(out);
         break;
     }
+    send_nmt_starts(out);  // before SYNC: a device started now answers this SYNC
     send(out, canopen::sync());
     ++counters_.syncs;
-    if (t - last_heartbeat_sent_ >= map_.bus.heartbeat_period_s - 1e-9) {
-      send(out, canopen::heartbeat(static_cast<std::uint8_t>(map_.bus.controller_node_id),
-                                   canopen::NmtState::kOperational));
+    if (booted_now) {
+      last_heartbeat_sent_ = t;  // the boot-up message is this period's heartbeat
+    } else if (t - last_heartbeat_sent_ >= map_.bus.heartbeat_period_s - 1e-9) {
+      send(out, canopen::heartbeat(own_id(), nmt_state_));
       last_heartbeat_sent_ = t;
     }
-    report_faults(out);  // last: the safe state and SYNC always have room
+    report_faults(out);  // after the safe state and SYNC, which always have room
   }
 
-  // A frame the transport could not send (the loop calls this).
-  void transport_failed() noexcept { latch(kFaultTransport); }
+  // A frame the transport could not send (the loop calls this): latched at
+  // once, so the next tick sends the safe state.
+  void write_failed() noexcept { latch(kFaultTransportWrite); }
+
+  // A transport read that failed (not an empty queue): read_error_limit of
+  // them in a row, with no frame read between, latch a fault.
+  void read_failed() noexcept {
+    ++counters_.read_errors;
+    if (++read_errors_in_a_row_ >= map_.supervision.read_error_limit) latch(kFaultTransportRead);
+  }
 
   // The frames that leave the valve safe: setpoint 0, control word DISABLED.
   // For shutdown (SIGINT/SIGTERM) and as the latched fault reaction.
   void safe_state(NodeFrames& out) noexcept { send_valve(out, cia408::kCommandDisabled, 0); }
 
-  // Explicit reset of latched faults: starts over from NMT start with every
-  // received value forgotten, so the node runs again only on fresh data (and
-  // resets a faulted valve with a rising edge of R on the way).
+  // Explicit reset of latched faults: the error-reset EMCY goes out with the
+  // next tick, which starts over from NMT start with every received value
+  // forgotten, so the node runs again only on fresh data (and resets a
+  // faulted valve with a rising edge of R on the way).
   void reset_faults(Scalar t) noexcept {
     if (phase_ != NodePhase::kSafe) return;
     ++counters_.resets;
     faults_ = 0;
     unreported_ = 0;
+    error_reset_pending_ = true;
     begin(t);
   }
 
   NodePhase phase() const noexcept { return phase_; }
-  std::uint32_t faults() const noexcept { return faults_; }
+  NodeFaultMask faults() const noexcept { return faults_; }
+  canopen::NmtState nmt_state() const noexcept { return nmt_state_; }
+  // Object 0x1001: the error register bits of every latched fault.
+  std::uint8_t error_register() const noexcept {
+    std::uint8_t r = 0;
+    for (int i = 0; i < kNodeFaultCount; ++i)
+      if (faults_ & fault_bit(i)) r |= kNodeFaults[i].error_register;
+    return r;
+  }
   const NodeCounters& counters() const noexcept { return counters_; }
   const NodeSample& sample() const noexcept { return sample_; }
   const CanMap& can_map() const noexcept { return map_; }
+  const TrajectoryApproach& approach() const noexcept { return approach_; }
   const ControllerDiagnostics& diagnostics() const noexcept { return controller_.diagnostics(); }
 
  private:
-  enum Device { kValve, kPosition, kP1, kP2, kDeviceCount };
-
   const DeviceParams& device(int d) const noexcept {
     switch (d) {
-      case kValve: return map_.valve.device;
-      case kPosition: return map_.position_sensor.device;
-      case kP1: return map_.pressure_p1.device;
+      case kDeviceValve: return map_.valve.device;
+      case kDevicePosition: return map_.position_sensor.device;
+      case kDeviceP1: return map_.pressure_p1.device;
       default: return map_.pressure_p2.device;
     }
   }
+  std::uint8_t node_id(int d) const noexcept { return static_cast<std::uint8_t>(device(d).node_id); }
+  std::uint8_t own_id() const noexcept { return static_cast<std::uint8_t>(map_.bus.controller_node_id); }
 
-  int device_of_heartbeat(std::uint32_t id) const noexcept {
-    for (int d = 0; d < kDeviceCount; ++d)
-      if (id == canopen::heartbeat_cob_id(static_cast<std::uint8_t>(device(d).node_id))) return d;
+  // The device whose heartbeat or EMCY this COB-ID is, or −1.
+  int device_of(std::uint32_t id) const noexcept {
+    for (int d = 0; d < kNodeDeviceCount; ++d)
+      if (id == canopen::heartbeat_cob_id(node_id(d)) || id == canopen::emcy_cob_id(node_id(d))) return d;
     return -1;
   }
 
@@ -281,15 +364,69 @@ class ControllerNode {
     for (bool& op : operational_) op = false;
     for (std::uint64_t& s : updated_at_sync_) s = counters_.syncs;
     fresh_ = 0;
+    start_pending_ = 0;
     enable_started_ = t;
     valve_ = cia408::ValveState::kNotReady;
     command_ = cia408::kCommandInit;
+    setpoint_ = 0;
+    spool_off_since_ = kNever;
+    position_off_since_ = kNever;
     y_ = Measurement{};
   }
 
-  void refreshed(int device) noexcept {
-    updated_at_sync_[device] = counters_.syncs;
-    fresh_ |= 1u << device;
+  // True, and the stall fault latched, when t lies more than
+  // stale_sync_periods periods after the last tick: the loop did not run
+  // for that long, so nothing it reads now is of this period.
+  bool stalled(Scalar t) noexcept {
+    const Scalar gap = t - last_tick_, period = map_.bus.sync_period_s;
+    if (!ticked_ || !(gap > (map_.bus.stale_sync_periods + 0.5) * period)) return false;
+    if (!(faults_ & fault_bit(kFaultStall))) {
+      const Scalar late = std::floor(gap / period + 0.5);
+      detail_[kFaultStall] = late < 4e9 ? static_cast<std::uint32_t>(late) : 0xFFFFFFFFu;
+    }
+    latch(kFaultStall);
+    return true;
+  }
+
+  void on_error_frame(const CanFrame& f) noexcept {
+    ++counters_.error_frames;
+    if (f.id & kCanErrorBusOff)
+      latch(kFaultBusOff);
+    else if ((f.id & kCanErrorControllerProblem) && (f.data[1] & (kCanErrorRxPassive | kCanErrorTxPassive)))
+      latch(kFaultErrorPassive);
+    else
+      ++counters_.bus_errors;  // bus errors, warnings, a restart after bus-off: below error-passive
+  }
+
+  void on_heartbeat(int d, const CanFrame& f, Scalar t) noexcept {
+    if (!expect(f, 1)) return;
+    heartbeat_seen_[d] = t;
+    const bool operational = f.data[0] == static_cast<std::uint8_t>(canopen::NmtState::kOperational);
+    operational_[d] = operational;
+    if (operational) return;
+    if (phase_ == NodePhase::kRunning)
+      latch(kFaultNotOperational + d);
+    else if (phase_ == NodePhase::kEnabling)
+      start_pending_ |= 1u << d;  // booted late or dropped out: start it (again)
+  }
+
+  void on_device_emcy(int d, const CanFrame& f) noexcept {
+    if (f.remote || f.dlc < 2) {
+      ++counters_.malformed;
+      return;
+    }
+    ++counters_.device_emcy;
+    const std::uint16_t code = canopen::get_u16(f, 0);
+    if (code == canopen::kEmcyErrorReset) return;  // the device's errors are gone: nothing to latch
+    counters_.device_emcy_code[d] = code;
+    if (!(faults_ & fault_bit(kFaultDeviceEmcy + d)))
+      detail_[kFaultDeviceEmcy + d] = code | (static_cast<std::uint32_t>(node_id(d)) << 16);
+    latch(kFaultDeviceEmcy + d);
+  }
+
+  void refreshed(int d) noexcept {
+    updated_at_sync_[d] = counters_.syncs;
+    fresh_ |= 1u << d;
   }
 
   bool expect(const CanFrame& f, int dlc) noexcept {
@@ -300,46 +437,69 @@ class ControllerNode {
     return true;
   }
 
-  static Scalar decode(const PdoSignal& s, const CanFrame& f) noexcept {
-    Scalar raw = 0;
-    switch (s.encoding) {
-      case SignalEncoding::kInt16: raw = canopen::get_i16(f, s.byte_offset); break;
-      case SignalEncoding::kInt32: raw = canopen::get_i32(f, s.byte_offset); break;
-      case SignalEncoding::kReal32: raw = canopen::get_real32(f, s.byte_offset); break;
-    }
-    return raw * s.scale + s.offset;
-  }
-
-  void latch(std::uint32_t fault) noexcept {
-    if (faults_ & fault) return;
-    faults_ |= fault;
-    unreported_ |= fault;
+  void latch(int fault) noexcept {
+    const NodeFaultMask bit = fault_bit(fault);
+    if (faults_ & bit) return;
+    faults_ |= bit;
+    unreported_ |= bit;
     ++counters_.faults;
+    ++counters_.fault_counts[fault];
   }
 
   void check_timeouts(Scalar t) noexcept {
-    static constexpr std::uint32_t heartbeat_fault[kDeviceCount] = {kFaultHeartbeatValve, kFaultHeartbeatPosition,
-                                                                    kFaultHeartbeatP1, kFaultHeartbeatP2};
-    static constexpr std::uint32_t stale_fault[kDeviceCount] = {kFaultStaleValve, kFaultStalePosition, kFaultStaleP1,
-                                                                kFaultStaleP2};
-    for (int d = 0; d < kDeviceCount; ++d) {
-      if (t - heartbeat_seen_[d] > device(d).heartbeat_timeout_s) latch(heartbeat_fault[d]);
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      if (t - heartbeat_seen_[d] > device(d).heartbeat_timeout_s) latch(kFaultHeartbeat + d);
       if (phase_ == NodePhase::kRunning &&
           counters_.syncs - updated_at_sync_[d] > static_cast<std::uint64_t>(map_.bus.stale_sync_periods))
-        latch(stale_fault[d]);
+        latch(kFaultStale + d);
     }
     if (phase_ == NodePhase::kEnabling && t - enable_started_ > map_.bus.enable_timeout_s) latch(kFaultEnableTimeout);
   }
 
-  // One EMCY per latched fault, as many as the tick still has room for.
+  // A band exceeded since `since` latches `fault` once it has lasted `time_s`.
+  void follow(bool beyond, Scalar t, Scalar& since, Scalar time_s, int fault) noexcept {
+    if (!beyond) {
+      since = kNever;
+      return;
+    }
+    if (since == kNever) since = t;
+    if (t - since >= time_s - 1e-9) latch(fault);
+  }
+
+  // The spool reported (0x6301, from the SYNC before this tick) against the
+  // setpoint the node sent for that SYNC (0x6300).
+  void check_spool_following(Scalar t) noexcept {
+    const SupervisionParams& s = map_.supervision;
+    const Scalar off = std::abs(sample_.spool_actual - setpoint_) / map_.valve.full_scale_command;
+    follow(!(off <= s.spool_following_band), t, spool_off_since_, s.spool_following_time_s, kFaultSpoolFollowing);
+  }
+
+  // EMCYs: the error reset after reset_faults(), then one per latched fault,
+  // as many as the tick still has room for.
   void report_faults(NodeFrames& out) noexcept {
-    for (int i = 0; i < kNodeFaultCount && unreported_ && out.size() < kNodeFramesCapacity; ++i) {
-      if (!(unreported_ & (1u << i))) continue;
-      unreported_ &= ~(1u << i);
-      ++counters_.fault_counts[i];
-      send(out, canopen::emcy(static_cast<std::uint8_t>(map_.bus.controller_node_id), kNodeFaultEmcyCodes[i],
-                              0x11 /* generic + communication */, static_cast<std::uint8_t>(i), 0));
+    if (error_reset_pending_ && out.size() < kNodeFramesCapacity) {
+      error_reset_pending_ = false;
+      send(out, canopen::emcy(own_id(), canopen::kEmcyErrorReset, 0, 0, 0));
       ++counters_.emcy_sent;
+    }
+    for (int i = 0; i < kNodeFaultCount && unreported_ && out.size() < kNodeFramesCapacity; ++i) {
+      if (!(unreported_ & fault_bit(i))) continue;
+      unreported_ &= ~fault_bit(i);
+      send(out, canopen::emcy(own_id(), kNodeFaults[i].emcy_code, error_register(), static_cast<std::uint8_t>(i),
+                              detail_[i]));
+      ++counters_.emcy_sent;
+    }
+  }
+
+  // NMT start to each device that needs it, by its node id, leaving room for
+  // SYNC, the heartbeat and one EMCY (the rest waits for the next tick).
+  void send_nmt_starts(NodeFrames& out) noexcept {
+    if (phase_ == NodePhase::kSafe) start_pending_ = 0;
+    for (int d = 0; d < kNodeDeviceCount && start_pending_ && out.size() + 3 < kNodeFramesCapacity; ++d) {
+      if (!(start_pending_ & (1u << d))) continue;
+      start_pending_ &= ~(1u << d);
+      send(out, canopen::nmt(canopen::NmtCommand::kStart, node_id(d)));
+      ++counters_.nmt_starts;
     }
   }
 
@@ -361,10 +521,11 @@ class ControllerNode {
       case ValveState::kDisabled: next = kCommandHold; break;
       case ValveState::kHold: next = kCommandActive; break;
       case ValveState::kActive:
-        if (fresh_ != (1u << kDeviceCount) - 1) break;  // every device heard from since enabling began
+        if (fresh_ != (1u << kNodeDeviceCount) - 1) break;  // every device heard from since enabling began
         phase_ = NodePhase::kRunning;
         run_started_ = t;
         controller_.reset();
+        approach_.start(y_.position_m - evaluate(trajectory_, 0).x, map_.approach);
         run_step(t, out);
         return;
       default: break;
@@ -375,13 +536,21 @@ class ControllerNode {
 
   void run_step(Scalar t, NodeFrames& out) noexcept {
     const Scalar tr = t - run_started_;
-    const Reference r = evaluate(trajectory_, tr);
-    const Scalar u = controller_.update(tr, r, y_);
+    const Reference r = approach_.apply(evaluate(trajectory_, tr), tr);
+    const SupervisionParams& s = map_.supervision;
+    follow(!(std::abs(y_.position_m - r.x) <= s.position_following_band_m), t, position_off_since_,
+           s.position_following_time_s, kFaultPositionFollowing);
+    const Scalar u = faults_ ? 0 : controller_.update(tr, r, y_);
     sample_.t_run = tr;
     sample_.reference = r;
     sample_.measurement = y_;
+    if (!std::isfinite(u)) latch(kFaultCommandNotFinite);
+    if (faults_) {  // seen in this tick: the safe state goes out in it
+      phase_ = NodePhase::kSafe;
+      safe_state(out);
+      return;
+    }
     sample_.u = u;
-    sample_.valve = valve_;
     send_valve(out, cia408::kCommandActive, u);
   }
 
@@ -389,8 +558,10 @@ class ControllerNode {
     CanFrame f;
     f.id = static_cast<std::uint32_t>(map_.valve.rpdo_cob_id);
     f.dlc = 4;
+    const std::int16_t counts = cia408::spool_counts(u, map_.valve.full_scale_command);
     canopen::put_u16(f, 0, control_word);
-    canopen::put_i16(f, 2, cia408::spool_counts(u, map_.valve.full_scale_command));
+    canopen::put_i16(f, 2, counts);
+    setpoint_ = cia408::spool_value(counts, map_.valve.full_scale_command);
     if (control_word != cia408::kCommandActive) sample_.u = 0;
     sample_.valve = valve_;
     send(out, f);
@@ -403,20 +574,34 @@ class ControllerNode {
       ++counters_.dropped;
   }
 
+  static constexpr Scalar kNever = -1e300;
+
   CanMap map_;
   TrajectoryParams trajectory_;
   Controller controller_;
+  TrajectoryApproach approach_;
   NodePhase phase_ = NodePhase::kStartup;
+  canopen::NmtState nmt_state_ = canopen::NmtState::kBootUp;
   bool started_ = false;
-  std::uint32_t faults_ = 0;
-  std::uint32_t unreported_ = 0;  // latched, EMCY not yet sent
+  bool booted_ = false;  // the boot-up message went out since start()
+  bool ticked_ = false;
+  bool error_reset_pending_ = false;
+  NodeFaultMask faults_ = 0;
+  NodeFaultMask unreported_ = 0;  // latched, EMCY not yet sent
+  std::uint32_t detail_[kNodeFaultCount] = {};  // the EMCY's detail of each fault
   std::uint32_t fresh_ = 0;       // devices heard from since enabling began, by bit
-  Scalar heartbeat_seen_[kDeviceCount] = {};
-  bool operational_[kDeviceCount] = {};
-  std::uint64_t updated_at_sync_[kDeviceCount] = {};
+  std::uint32_t start_pending_ = 0;  // devices to send NMT start to, by bit
+  int read_errors_in_a_row_ = 0;
+  Scalar heartbeat_seen_[kNodeDeviceCount] = {};
+  bool operational_[kNodeDeviceCount] = {};
+  std::uint64_t updated_at_sync_[kNodeDeviceCount] = {};
+  Scalar last_tick_ = 0;
   Scalar enable_started_ = 0;
   Scalar run_started_ = 0;
   Scalar last_heartbeat_sent_ = 0;
+  Scalar setpoint_ = 0;           // the spool setpoint of the last valve RPDO, in units of u
+  Scalar spool_off_since_ = kNever;
+  Scalar position_off_since_ = kNever;
   cia408::ValveState valve_ = cia408::ValveState::kNotReady;
   std::uint16_t command_ = cia408::kCommandInit;
   Measurement y_;

@@ -12,6 +12,7 @@
 #include <optional>
 #include <string>
 #include <utility>
+#include <variant>
 #include <vector>
 
 #include "ehservo/can/can_map.hpp"
@@ -19,6 +20,7 @@
 #include "ehservo/config/scenario_file.hpp"
 #include "ehservo/config/toml_reader.hpp"
 #include "ehservo/control/any_controller.hpp"
+#include "ehservo/control/ppnarc.hpp"
 #include "ehservo/sim/scenario.hpp"
 
 namespace ehservo {
@@ -106,6 +108,16 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
   validate_signal(v, "position_sensor.velocity", m.position_sensor.velocity, m.position_sensor.device.tpdo_dlc);
   validate_signal(v, "pressure_p1.pressure", m.pressure_p1.pressure, m.pressure_p1.device.tpdo_dlc);
   validate_signal(v, "pressure_p2.pressure", m.pressure_p2.pressure, m.pressure_p2.device.tpdo_dlc);
+  const SupervisionParams& sv = m.supervision;
+  if (sv.read_error_limit < 1)
+    v.fail("supervision.read_error_limit", std::to_string(sv.read_error_limit) + " must be >= 1");
+  v.positive("supervision.spool_following_band", sv.spool_following_band);
+  v.non_negative("supervision.spool_following_time_s", sv.spool_following_time_s);
+  v.positive("supervision.position_following_band_m", sv.position_following_band_m);
+  v.non_negative("supervision.position_following_time_s", sv.position_following_time_s);
+  v.non_negative("approach.max_start_error_m", m.approach.max_start_error_m);
+  v.positive("approach.speed_m_s", m.approach.speed_m_s);
+  v.positive("approach.min_time_s", m.approach.min_time_s);
   if (b.bitrate_bit_s > 0 && b.sync_period_s > 0) {
     const Scalar load = predicted_bus_load(m);
     if (!(load <= b.max_bus_load))
@@ -156,6 +168,20 @@ inline RigLoadResult load_rig_file(const std::string& path, const ConfigOverride
     if (s.config) {
       c.scenario = std::move(*s.config);
       scenario_period_s = c.scenario.simulation.controller_period_s;
+      // Remark 1: the start error the node hands its controller must lie inside the funnel.
+      if (const ControllerSpec* spec = c.scenario.find(c.controller))
+        if (const auto* g = std::get_if<PpnarcGains>(&spec->gains))
+          if (!(c.can.approach.max_start_error_m < g->performance.rho0_m))
+            out.issues.push_back({path, "approach.max_start_error_m",
+                                  detail::format_real(c.can.approach.max_start_error_m) + " must be < rho0_m = " +
+                                      detail::format_real(g->performance.rho0_m) + " of controller " + c.controller +
+                                      " (Remark 1: the start error must lie inside the funnel)"});
+      const Scalar limit = c.scenario.controller_model.command_limit;
+      if (limit != c.can.valve.full_scale_command)
+        out.issues.push_back({path, "valve.full_scale_command",
+                              detail::format_real(c.can.valve.full_scale_command) + " must equal the scenario's " +
+                                  "controller_model.command_limit = " + detail::format_real(limit) +
+                                  ": the controllers' idea of the valve's full opening"});
       if (!c.scenario.find(c.controller))
         out.issues.push_back({path, "controller", "\"" + c.controller + "\" is not a controller of " + scenario_path});
     }

@@ -144,6 +144,7 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
 
   validate_geometry(v, "controller_model", c.controller_model);
   v.positive("controller_model.min_pressure_drop_pa", c.controller_model.min_pressure_drop_pa);
+  v.positive("controller_model.command_limit", c.controller_model.command_limit);
 
   const ParameterBox& box = c.parameter_box;
   for (int i = 0; i < 4; ++i) {

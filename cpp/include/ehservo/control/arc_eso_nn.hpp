@@ -107,9 +107,12 @@ class ArcEsoNn {
     diag_.disturbance = eso_.disturbance();
     record_backstepping(diag_, z1, z2, z3, ks2, nn1, nn2, pl, th);
 
-    // The observer's model terms, with the u this sample applies.
+    // The observer's model terms, with the u the valve applies this sample:
+    // fed a command beyond the valve's full opening (an error held by an end
+    // stop or a stuck spool) it would integrate an authority that is not there.
     const Scalar model2 = -th[0] * x2;
-    const Scalar model3 = -th[1] * hy.velocity_gain * x2 - th[2] * hy.leakage_term + th[3] * pl.valve_gain * pl.u;
+    const Scalar model3 =
+        -th[1] * hy.velocity_gain * x2 - th[2] * hy.leakage_term + th[3] * pl.valve_gain * model_.applied(pl.u);
     eso_.advance(y.position_m, model2, model3, h_);
     est_.adapt(adaptation_function(x2, z2, z3, pl.phi_x), h1, z2, h2, z3, h_);
     return pl.u;

@@ -31,6 +31,10 @@ struct CylinderModel {
   // divide by zero. 1 % of ps − pr keeps the floor far below any working
   // point.
   Scalar min_pressure_drop_pa = 8e4;
+  // ±u at the valve's full opening: the most a command can do. An observer
+  // of the plant must be fed the command the valve applies, not a larger
+  // one it cannot (ARC+ESO+NN held at an end stop reached NaN in 7 steps).
+  Scalar command_limit = 10.0;
 
   template <class V>
   void visit(V& v) {
@@ -42,6 +46,12 @@ struct CylinderModel {
     v("supply_pressure_pa", supply_pressure_pa);
     v("return_pressure_pa", return_pressure_pa);
     v("min_pressure_drop_pa", min_pressure_drop_pa);
+    v("command_limit", command_limit);
+  }
+
+  // u as the valve applies it: within ±command_limit (NaN stays NaN).
+  Scalar applied(Scalar u) const noexcept {
+    return u > command_limit ? command_limit : (u < -command_limit ? -command_limit : u);
   }
 };
 
