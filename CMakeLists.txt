@@ -11,6 +11,7 @@ option(EHSERVO_BUILD_FUZZ "Build the libFuzzer targets (needs clang)" OFF)
 option(EHSERVO_BUILD_BENCH "Build the benchmarks (Google Benchmark, callgrind driver)" OFF)
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(Threads REQUIRED)  # ehservo-rt's telemetry writer
 
 # The include directory of a header-only dependency found at <found>/<folder>.
 # Natively that is <found> itself. A cross compiler must not get the build
@@ -63,7 +64,7 @@ target_link_libraries(ehservo_config INTERFACE ehservo::ehservo)
 
 if(EHSERVO_BUILD_RT)
   add_executable(ehservo-rt apps/ehservo_rt.cpp)
-  target_link_libraries(ehservo-rt PRIVATE ehservo::config)
+  target_link_libraries(ehservo-rt PRIVATE ehservo::config Threads::Threads)
   target_compile_options(ehservo-rt PRIVATE -Wall -Wextra)
   # Hardened as Debian builds its binaries; -z now also resolves every
   # symbol at start-up, so no lazy binding happens inside the loop.
@@ -95,7 +96,7 @@ if(EHSERVO_BUILD_BENCH)
   target_link_libraries(callgrind_steps PRIVATE ehservo::config)
   # ehservo-rt counting every operator new in its loop.
   add_executable(ehservo-rt-counting apps/ehservo_rt.cpp)
-  target_link_libraries(ehservo-rt-counting PRIVATE ehservo::config)
+  target_link_libraries(ehservo-rt-counting PRIVATE ehservo::config Threads::Threads)
   target_compile_definitions(ehservo-rt-counting PRIVATE EHSERVO_COUNT_ALLOCATIONS)
   foreach(t bench_steps callgrind_steps)
     target_compile_definitions(${t} PRIVATE EHSERVO_CONFIG_DIR="${PROJECT_SOURCE_DIR}/firmware_config")

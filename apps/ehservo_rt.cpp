@@ -14,9 +14,11 @@
 // Each period: read → update → write, then clock_nanosleep to the next
 // absolute deadline. Setup (parsing, socket, buffers, mlockall, SCHED_FIFO,
 // the 0 µs CPU latency request) happens before the loop; the loop allocates
-// nothing. With --log, telemetry goes to a
-// preallocated buffer and is written as CSV after the loop. SIGINT/SIGTERM
-// end the loop; the safe-state frames are sent before exit.
+// nothing. With --log, telemetry goes through a fixed ring to a writer
+// thread (telemetry_log.hpp): memory stays flat however long the run.
+// SIGINT, SIGTERM, SIGHUP and SIGQUIT end the loop; then the safe state goes
+// out every period until the valve reports it, within bus.shutdown_timeout_s
+// (exit 4 if it does not).
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
@@ -32,6 +34,7 @@
 #include "ehservo/rt/realtime_loop.hpp"
 #include "ehservo/sim/scenario.hpp"
 #include "ehservo/sim/simulator.hpp"
+#include "telemetry_log.hpp"
 
 #ifdef EHSERVO_COUNT_ALLOCATIONS
 // A build that counts every operator new while the loop runs (bench/: "no
@@ -39,11 +42,11 @@
 #include <atomic>
 #include <new>
 namespace {
-std::atomic<bool> g_counting{false};
+thread_local bool g_counting = false;  // the loop's thread only, not the telemetry writer
 std::atomic<unsigned long long> g_allocations{0};
 }  // namespace
 void* operator new(std::size_t n) {
-  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (g_counting) g_allocations.fetch_add(1, std::memory_order_relaxed);
   if (void* p = std::malloc(n ? n : 1)) return p;
   throw std::bad_alloc();
 }
@@ -59,6 +62,7 @@ void on_signal(int) { g_stop = 1; }
 constexpr int kExitUsage = 2;
 constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
 constexpr int kExitNoRt = 3;
+constexpr int kExitNotConfirmed = 4;  // the valve did not report its safe state at exit
 
 struct Options {
   std::string config;
@@ -126,44 +130,10 @@ Options parse(int argc, char** argv) {
   if (o.sim && !o.can.empty()) usage_error("give at most one of --can IFACE and --sim");
   if (!(o.duration_s > 0) || (o.duration_s > 86400 && o.duration_s != INFINITY))
     usage_error("--duration must lie in (0, 86400] s, or be inf");
-  if (!o.log.empty() && o.duration_s == INFINITY)
-    usage_error("--log keeps every period's telemetry in memory until the end: give a finite --duration");
   if (o.priority < 1 || o.priority > 99) usage_error("--priority must lie in [1, 99]");
   if (o.period_s != 0 && !o.sim) usage_error("--period is for --sim only: on the bus the period is the SYNC period");
   if (o.period_s != 0 && !(o.period_s >= 1e-5 && o.period_s <= 1.0)) usage_error("--period must lie in [1e-5, 1] s");
   return o;
-}
-
-struct TelemetryRow {
-  double t, t_run, x1d, x1, x2, p1, p2, u, e, rho, z1, z2, z3, latency_us;
-  int phase, valve;
-  std::uint64_t faults;
-};
-
-const char* phase_name(ehservo::NodePhase p) {
-  switch (p) {
-    case ehservo::NodePhase::kStartup: return "startup";
-    case ehservo::NodePhase::kEnabling: return "enabling";
-    case ehservo::NodePhase::kRunning: return "running";
-    default: return "safe";
-  }
-}
-
-bool write_telemetry(const std::string& path, const std::vector<TelemetryRow>& rows, std::size_t n) {
-  const std::string partial = path + ".partial";
-  std::FILE* f = std::fopen(partial.c_str(), "w");
-  if (!f) return false;
-  std::fprintf(f, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,e_m,rho_m,z1,z2,z3,latency_us\n");
-  for (std::size_t i = 0; i < n; ++i) {
-    const TelemetryRow& r = rows[i];
-    std::fprintf(f, "%.6f,%.6f,%s,%s,%llu,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t, r.t_run,
-                 phase_name(static_cast<ehservo::NodePhase>(r.phase)),
-                 ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)),
-                 static_cast<unsigned long long>(r.faults), r.x1d, r.x1, r.x2,
-                 r.p1, r.p2, r.u, r.e, r.rho, r.z1, r.z2, r.z3, r.latency_us);
-  }
-  const bool ok = std::fclose(f) == 0;
-  return ok && std::rename(partial.c_str(), path.c_str()) == 0;
 }
 
 void print_latency(const ehservo::LatencyHistogram& h, const ehservo::PeriodicClock& clock, double period_us) {
@@ -239,7 +209,14 @@ int main(int argc, char** argv) {
   sim_params.controller_period_s = period_s;
   sim_params.plant_substeps = std::max(1, static_cast<int>(std::lround(period_s / plant_step)));
   SampledPlant sim_plant(plant, rig.scenario.initial_state.plant_state(), sim_params);
-  std::vector<TelemetryRow> telemetry(logging ? periods : 0);
+  TelemetryLog telemetry;  // its writer thread starts here, before SCHED_FIFO: it stays an ordinary thread
+  if (logging) {
+    const std::string err = telemetry.open(opt.log);
+    if (!err.empty()) {
+      std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry: %s\n", err.c_str());
+      return 1;
+    }
+  }
   auto histogram = std::make_unique<LatencyHistogram>();
 
   const std::string mem = lock_memory();
@@ -253,8 +230,12 @@ int main(int argc, char** argv) {
                  why->c_str());
   }
   if (opt.require_rt && !(mem.empty() && fifo.empty())) return kExitNoRt;
-  std::signal(SIGINT, on_signal);
-  std::signal(SIGTERM, on_signal);
+  // Every signal that asks a process to end ends the loop the same way: the
+  // safe state, confirmed by the valve, then exit.
+  struct sigaction stop {};
+  stop.sa_handler = on_signal;
+  sigemptyset(&stop.sa_mask);
+  for (const int signum : {SIGINT, SIGTERM, SIGHUP, SIGQUIT}) sigaction(signum, &stop, nullptr);
   std::printf("ehservo-rt: %s, controller %s (%s), %.0f us period, %s, predicted bus load %.1f %%\n",
               rig.name.c_str(), spec.key.c_str(), spec.label.c_str(), period_s * 1e6,
               opt.sim ? "plant in-process (--sim)" : ("SocketCAN " + interface).c_str(),
@@ -344,22 +325,43 @@ int main(int argc, char** argv) {
       row.z2 = d.z2;
       row.z3 = d.z3;
     }
-    if (logging) telemetry[k] = row;
+    if (logging) telemetry.push(row);
   }
 
 #ifdef EHSERVO_COUNT_ALLOCATIONS
   g_counting = false;
   std::printf("heap allocations in the loop: %llu\n", g_allocations.load());
 #endif
-  // Shutdown: the valve to its safe state first, then the report.
+  // Shutdown: the safe state every period, until the valve's status word
+  // reports it or shutdown_timeout_s has passed; a frame the queue refuses
+  // waits for room (POLLOUT) within that time.
+  bool confirmed = true;
   if (node) {
-    out.clear();
-    node->safe_state(out);
-    out.push(canopen::sync());
-    for (const CanFrame& frame : out) bus->write(frame);
+    node->stop();
+    const std::int64_t deadline = monotonic_ns() + static_cast<std::int64_t>(rig.can.bus.shutdown_timeout_s * 1e9);
+    while (!node->safe_confirmed() && monotonic_ns() < deadline) {
+      clock.wait();
+      const Scalar t = static_cast<Scalar>(clock.elapsed_periods() - 1) * period_s;
+      CanFrame f;
+      for (int reads = 0; reads < kMaxReadsPerPeriod && bus->read(f) == TransportStatus::kOk; ++reads)
+        node->receive(f, t);
+      out.clear();
+      node->tick(t, out);
+      for (const CanFrame& frame : out) {
+        TransportStatus w;
+        while ((w = bus->write(frame)) == TransportStatus::kBusy) {
+          const std::int64_t left_ms = (deadline - monotonic_ns()) / 1000000;
+          if (left_ms <= 0 || !bus->wait_writable(static_cast<int>(left_ms))) break;
+        }
+      }
+    }
+    confirmed = node->safe_confirmed();
   }
   std::printf("ehservo-rt: %s after %zu periods%s\n", g_stop ? "stopped by signal" : "done", k,
-              node ? ", safe-state frames sent" : "");
+              !node ? "" : confirmed ? ", the valve reports its safe state (DISABLED)" : "");
+  if (!confirmed)
+    std::fprintf(stderr, "ehservo-rt: error: the valve did not report its safe state within %g s "
+                         "(bus.shutdown_timeout_s): it may still be open; check it\n", rig.can.bus.shutdown_timeout_s);
   print_latency(*histogram, clock, period_s * 1e6);
   if (node) {
     const NodeCounters& c = node->counters();
@@ -379,11 +381,14 @@ int main(int argc, char** argv) {
     }
   }
   if (logging) {
-    if (!write_telemetry(opt.log, telemetry, k)) {
-      std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry to %s: %s\n", opt.log.c_str(), std::strerror(errno));
+    const std::string err = telemetry.close();
+    if (!err.empty()) {
+      std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry: %s\n", err.c_str());
       return 1;
     }
-    std::printf("telemetry: %zu rows written to %s\n", k, opt.log.c_str());
+    std::printf("telemetry: %llu rows written to %s, %llu dropped (the writer fell behind)\n",
+                static_cast<unsigned long long>(telemetry.written()), opt.log.c_str(),
+                static_cast<unsigned long long>(telemetry.dropped()));
   }
-  return 0;
+  return confirmed ? 0 : kExitNotConfirmed;
 }

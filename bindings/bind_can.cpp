@@ -95,6 +95,10 @@ void bind_can(py::module_& m) {
       .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"),
            "Explicit reset of latched faults (in the safe phase only): the next tick sends the error-reset EMCY and "
            "starts over from NMT start.")
+      .def("stop", &ControllerNode::stop,
+           "The process is ending: every tick sends the safe state from now on; safe_confirmed tells once the "
+           "valve reports DISABLED.")
+      .def_property_readonly("safe_confirmed", &ControllerNode::safe_confirmed)
       .def("write_failed", &ControllerNode::write_failed,
            "Tells the node a frame could not be sent: latches transport_write.")
       .def("read_failed", &ControllerNode::read_failed,

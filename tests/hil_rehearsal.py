@@ -7,8 +7,8 @@ the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
 1. track_then_kill_rig: `ehservo rig` and `ehservo-rt` on vcan0 track Case 2's
    trajectory; then the rig is killed (SIGKILL: no goodbye on the bus) and the
    controller must drive the valve to its safe state.
-2. sigterm_controller: the controller is stopped with SIGTERM while running; the
-   rig must see the valve disabled.
+2. stop_controller (SIGTERM, then SIGHUP): the controller is stopped while running;
+   it must send the safe state until the rig's valve reports DISABLED, and exit 0.
 
 Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
 """
@@ -147,15 +147,16 @@ def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> d
     }
 
 
-def sigterm_controller(rig: Path, results: Path, node_ids, track_s: float) -> dict:
-    recorder = BusRecorder(results / "bus_sigterm_controller.asc")
+def stop_controller(rig: Path, results: Path, node_ids, track_s: float, signum: int) -> dict:
+    name = signal.Signals(signum).name
+    recorder = BusRecorder(results / f"bus_{name.lower()}_controller.asc")
     rig_proc = start_rig(rig)
     try:
         ready = rig_ready(recorder, node_ids, 120)
-        rt = start_controller(rig, 600.0, results / "telemetry_sigterm_controller.csv")
+        rt = start_controller(rig, 600.0, results / f"telemetry_{name.lower()}_controller.csv")
         running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
         time.sleep(track_s)
-        rt.send_signal(signal.SIGTERM)
+        rt.send_signal(signum)
         rt_out, _ = rt.communicate(timeout=60)
         time.sleep(1.0)  # the rig answers the last SYNC
         rig_proc.send_signal(signal.SIGINT)
@@ -194,7 +195,8 @@ def main() -> int:
     started = time.monotonic()
     out = {
         "track_then_kill_rig": track_then_kill_rig(args.rig, args.results, node_ids, args.track_s),
-        "sigterm_controller": sigterm_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0)),
+        "stop_controller": {name: stop_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0),
+                                                  getattr(signal, name)) for name in ("SIGTERM", "SIGHUP")},
         "wall_s": time.monotonic() - started,
         "in_vm": os.environ.get("VCAN_VM") == "1",
     }

@@ -241,3 +241,16 @@ def test_read_errors_in_a_row_latch_and_a_frame_between_them_does_not():
     assert loop.node.faults == []
     loop.node.read_failed()
     assert loop.node.faults == ["transport_read"] and loop.node.counters["read_errors"] == 2 * limit - 1
+
+
+def test_stop_sends_the_safe_state_until_the_valve_reports_disabled():
+    loop = Loop()
+    loop.enable()
+    loop.node.stop()
+    out = loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())
+    assert loop.node.phase == "safe" and [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
+    assert not loop.node.safe_confirmed  # the valve still says ACTIVE
+    loop.node.reset_faults(loop.k * PERIOD)  # no way back from a stop
+    out = loop.step(heartbeats() + [valve_status(DISABLED)] + sensors())
+    assert loop.node.safe_confirmed and loop.node.phase == "safe"
+    assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)] and loop.node.faults == []

@@ -82,13 +82,16 @@ def test_killing_the_rig_drives_the_controller_to_safe_state_within_the_configur
     assert r["all_rpdo_after_safe_are_safe"]
     assert r["final_phase"] == "safe" and r["final_faults"] != 0
     assert "fault latched: stale_" in r["controller_output"]
-    assert r["controller_exit"] == 0
+    # with the rig gone nothing reports the valve safe at exit: ehservo-rt says so, exit 4
+    assert r["controller_exit"] == 4 and "did not report its safe state" in r["controller_output"]
 
 
-def test_sigterm_of_the_controller_leaves_the_valve_disabled(rehearsal):
-    r = rehearsal["sigterm_controller"]
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_a_stopped_controller_exits_once_the_valve_reports_disabled(rehearsal, signame):
+    r = rehearsal["stop_controller"][signame]
     assert r["rig_ready"] and r["controller_reached_running"], r["controller_output"]
-    assert "stopped by signal" in r["controller_output"] and "safe-state frames sent" in r["controller_output"]
+    out = r["controller_output"]
+    assert "stopped by signal" in out and "the valve reports its safe state (DISABLED)" in out
     assert r["controller_exit"] == 0
     assert r["last_rpdo_control_word"] == 0x0001 and r["last_rpdo_setpoint"] == 0
     assert r["last_valve_status"] == 0x9  # DISABLED, as the rig's valve reports it

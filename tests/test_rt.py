@@ -49,7 +49,6 @@ def test_sim_loop_tracks_and_reports_its_timing(tmp_path):
         (["--config", RIG, "--sim", "--can", "vcan0"], "give at most one of --can IFACE and --sim"),
         (["--config", RIG, "--sim", "--duration", "-1"], "--duration must lie in"),
         (["--config", RIG, "--sim", "--duration", "1e6"], "--duration must lie in (0, 86400] s, or be inf"),
-        (["--config", RIG, "--sim", "--duration", "inf", "--log", "x.csv"], "give a finite --duration"),
         (["--check-config", RIG, "--sim"], "--check-config takes no other option"),
         (["--config", RIG, "--sim", "--duration", "abc"], "--duration expects a number"),
         (["--config", RIG, "--sim", "--bogus"], "unknown argument '--bogus'"),
@@ -114,17 +113,28 @@ def test_check_config_refuses_an_incomplete_rig(tmp_path, edit, message):
     assert "1 problem in the configuration" in run.stderr and message in run.stderr
 
 
-def test_duration_inf_runs_until_sigterm():
-    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT])
+def test_duration_inf_runs_until_a_signal_and_logs_every_period_through_the_ring(tmp_path, signum):
+    log = tmp_path / "telemetry.csv"
+    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf", "--log", log],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().startswith("ehservo-rt: rig, controller C1")  # the loop is about to start
-        proc.send_signal(signal.SIGTERM)
+        while not (tmp_path / "telemetry.csv.partial").exists() or (tmp_path / "telemetry.csv.partial").stat().st_size < 20000:
+            assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signum)
         out, err = proc.communicate(timeout=30)
     finally:
         proc.kill()
     assert proc.returncode == 0, err
     assert "stopped by signal" in out
+    periods = int(re.search(r"stopped by signal after (\d+) periods", out)[1])
+    written, dropped = map(int, re.search(r"telemetry: (\d+) rows written to .*, (\d+) dropped", out).groups())
+    with log.open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == written == periods and dropped == 0
+    assert [float(r["t_s"]) for r in rows[:3]] == [0.0, 0.001, 0.002]
+    assert not log.with_name(log.name + ".partial").exists()
 
 
 def test_bad_config_lists_every_problem(tmp_path):

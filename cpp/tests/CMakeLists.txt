@@ -62,7 +62,8 @@ ehservo_add_test(ehservo_unit_tests
     test_simulator.cpp
     test_turning_phasor.cpp
     test_trajectory_approach.cpp
-  LIBS ehservo::ehservo)
+    test_spsc_ring.cpp
+  LIBS ehservo::ehservo Threads::Threads)
 
 ehservo_add_test(ehservo_config_tests
   SOURCES test_config.cpp test_controller_node.cpp

@@ -119,6 +119,7 @@ struct BusParams {
   Scalar sync_period_s = 1e-3;       // one SYNC, one control period
   int stale_sync_periods = 3;        // sensor data older than this many SYNCs is a fault
   Scalar enable_timeout_s = 2.0;     // NMT start to valve ACTIVE, or it is a fault
+  Scalar shutdown_timeout_s = 0.2;   // at exit: the valve must confirm its safe state within this
   Scalar heartbeat_period_s = 0.05;  // the controller's own heartbeat
   Scalar max_bus_load = 0.6;         // predicted worst-case load must stay below
 
@@ -129,6 +130,7 @@ struct BusParams {
     v("sync_period_s", sync_period_s);
     v("stale_sync_periods", stale_sync_periods);
     v("enable_timeout_s", enable_timeout_s);
+    v("shutdown_timeout_s", shutdown_timeout_s);
     v("heartbeat_period_s", heartbeat_period_s);
     v("max_bus_load", max_bus_load);
   }

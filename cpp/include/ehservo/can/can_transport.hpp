@@ -1,6 +1,6 @@
 // The one virtual seam of the real-time path: a CAN transport shaped like
 // python-can's BusABC and ros2_control's read()/write(). Each call returns a
-// status instead of throwing; none blocks.
+// status instead of throwing; none but wait_writable() blocks.
 #pragma once
 
 #include <cstdint>
@@ -23,6 +23,9 @@ class CanTransport {
   virtual TransportStatus read(CanFrame& frame) noexcept = 0;
   // Non-blocking: kOk when queued.
   virtual TransportStatus write(const CanFrame& frame) noexcept = 0;
+  // Blocks up to timeout_ms until a write can be queued (after kBusy): true
+  // if it can. For shutdown, where a frame must go out, never in the loop.
+  virtual bool wait_writable(int timeout_ms) noexcept = 0;
 };
 
 }  // namespace ehservo

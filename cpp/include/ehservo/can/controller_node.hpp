@@ -214,6 +214,8 @@ class ControllerNode {
       valve_ = cia408::decode_status(canopen::get_u16(f, 0));
       sample_.spool_actual = cia408::spool_value(canopen::get_i16(f, 2), map_.valve.full_scale_command);
       refreshed(kDeviceValve);
+      if (stopping_ && (valve_ == cia408::ValveState::kDisabled || valve_ == cia408::ValveState::kFaultDisabled))
+        safe_confirmed_ = true;
       if (valve_ == cia408::ValveState::kUnknown) latch(kFaultValveNotActive);
       // While enabling a valve fault is what the R edge resets; running, any
       // state but ACTIVE means the valve no longer follows the setpoint.
@@ -260,7 +262,7 @@ class ControllerNode {
     sample_.t = t;
     check_timeouts(t);
     if (phase_ == NodePhase::kRunning) check_spool_following(t);
-    if (faults_) phase_ = NodePhase::kSafe;
+    if (faults_ || stopping_) phase_ = NodePhase::kSafe;
     bool booted_now = false;
     switch (phase_) {
       case NodePhase::kStartup:
@@ -310,12 +312,22 @@ class ControllerNode {
   // For shutdown (SIGINT/SIGTERM) and as the latched fault reaction.
   void safe_state(NodeFrames& out) noexcept { send_valve(out, cia408::kCommandDisabled, 0); }
 
+  // The process is ending: from now on every tick sends the safe state, and
+  // safe_confirmed() tells once the valve's status word reports it (DISABLED
+  // or FAULT_DISABLED, received after this call). No reset leaves this.
+  void stop() noexcept {
+    stopping_ = true;
+    safe_confirmed_ = false;
+    phase_ = NodePhase::kSafe;
+  }
+  bool safe_confirmed() const noexcept { return safe_confirmed_; }
+
   // Explicit reset of latched faults: the error-reset EMCY goes out with the
   // next tick, which starts over from NMT start with every received value
   // forgotten, so the node runs again only on fresh data (and resets a
   // faulted valve with a rising edge of R on the way).
   void reset_faults(Scalar t) noexcept {
-    if (phase_ != NodePhase::kSafe) return;
+    if (phase_ != NodePhase::kSafe || stopping_) return;
     ++counters_.resets;
     faults_ = 0;
     unreported_ = 0;
@@ -586,6 +598,8 @@ class ControllerNode {
   bool booted_ = false;  // the boot-up message went out since start()
   bool ticked_ = false;
   bool error_reset_pending_ = false;
+  bool stopping_ = false;       // stop(): the safe state until the end
+  bool safe_confirmed_ = false;  // the valve reported DISABLED since stop()
   NodeFaultMask faults_ = 0;
   NodeFaultMask unreported_ = 0;  // latched, EMCY not yet sent
   std::uint32_t detail_[kNodeFaultCount] = {};  // the EMCY's detail of each fault

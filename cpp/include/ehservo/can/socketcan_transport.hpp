@@ -7,6 +7,7 @@
 #include <linux/can/error.h>
 #include <linux/can/raw.h>
 #include <net/if.h>
+#include <poll.h>
 #include <sys/ioctl.h>
 #include <sys/socket.h>
 #include <unistd.h>
@@ -79,6 +80,14 @@ class SocketCanTransport final : public CanTransport {
     out.dlc = f.can_dlc > 8 ? 8 : f.can_dlc;
     std::memcpy(out.data.data(), f.data, 8);
     return TransportStatus::kOk;
+  }
+
+  bool wait_writable(int timeout_ms) noexcept override {
+    pollfd p{fd_, POLLOUT, 0};
+    int n;
+    while ((n = ::poll(&p, 1, timeout_ms)) < 0 && errno == EINTR) {
+    }
+    return n > 0 && (p.revents & POLLOUT);
   }
 
   TransportStatus write(const CanFrame& in) noexcept override {

@@ -59,6 +59,7 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
   v.positive("bus.sync_period_s", b.sync_period_s);
   v.positive("bus.heartbeat_period_s", b.heartbeat_period_s);
   v.positive("bus.enable_timeout_s", b.enable_timeout_s);
+  v.greater("bus.shutdown_timeout_s", b.shutdown_timeout_s, "2 × sync_period_s", 2 * b.sync_period_s);
   v.positive("bus.max_bus_load", b.max_bus_load);
   if (b.stale_sync_periods < 1) v.fail("bus.stale_sync_periods", std::to_string(b.stale_sync_periods) + " must be >= 1");
   if (controller_period_s && std::abs(*controller_period_s - b.sync_period_s) > 1e-12 * b.sync_period_s)

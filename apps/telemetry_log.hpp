@@ -1,0 +1,100 @@
+// ehservo-rt's telemetry: one row per period, pushed by the real-time loop
+// into a fixed ring (never blocking, never allocating) and written as CSV by
+// a thread of its own, so memory stays flat whatever --duration says. A row
+// the ring cannot take (the writer fell behind by a whole ring) is counted
+// and reported, never waited for. The file is FILE.partial until close()
+// has written the last row, then renamed to FILE.
+#pragma once
+
+#include <atomic>
+#include <cerrno>
+#include <chrono>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <string>
+#include <thread>
+
+#include "ehservo/can/cia408_valve.hpp"
+#include "ehservo/can/controller_node.hpp"
+#include "ehservo/rt/spsc_ring.hpp"
+
+struct TelemetryRow {
+  double t, t_run, x1d, x1, x2, p1, p2, u, e, rho, z1, z2, z3, latency_us;
+  int phase, valve;
+  std::uint64_t faults;
+};
+
+inline const char* phase_name(ehservo::NodePhase p) {
+  switch (p) {
+    case ehservo::NodePhase::kStartup: return "startup";
+    case ehservo::NodePhase::kEnabling: return "enabling";
+    case ehservo::NodePhase::kRunning: return "running";
+    default: return "safe";
+  }
+}
+
+class TelemetryLog {
+ public:
+  static constexpr std::size_t kRingRows = 1 << 14;  // 16 s at 1 kHz: 2.3 MB
+
+  // Setup: opens PATH.partial, allocates the ring, starts the writer. "" on
+  // success, else what failed.
+  std::string open(const std::string& path) {
+    path_ = path;
+    file_ = std::fopen((path + ".partial").c_str(), "w");
+    if (!file_) return path + ".partial: " + std::strerror(errno);
+    std::fprintf(file_, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,e_m,rho_m,z1,z2,z3,latency_us\n");
+    writer_ = std::thread([this] { drain_until_closed(); });
+    return {};
+  }
+
+  // Real-time: no allocation, no lock, no wait.
+  void push(const TelemetryRow& row) noexcept {
+    if (!ring_.push(row)) dropped_.fetch_add(1, std::memory_order_relaxed);
+  }
+
+  // After the loop: writes what is left, closes and renames. "" on success.
+  std::string close() {
+    closing_.store(true, std::memory_order_release);
+    writer_.join();
+    const bool ok = !std::ferror(file_);
+    const bool closed = std::fclose(file_) == 0;
+    if (!(ok && closed)) return path_ + ".partial: write failed: " + std::strerror(errno);
+    if (std::rename((path_ + ".partial").c_str(), path_.c_str()) != 0)
+      return path_ + ": rename failed: " + std::strerror(errno);
+    return {};
+  }
+
+  std::uint64_t written() const noexcept { return written_; }
+  std::uint64_t dropped() const noexcept { return dropped_.load(std::memory_order_relaxed); }
+
+ private:
+  void drain_until_closed() {
+    TelemetryRow r;
+    for (;;) {
+      const bool last = closing_.load(std::memory_order_acquire);  // read before draining: nothing is missed
+      while (ring_.pop(r)) write(r);
+      if (last) return;
+      std::fflush(file_);
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    }
+  }
+
+  void write(const TelemetryRow& r) {
+    std::fprintf(file_, "%.6f,%.6f,%s,%s,%llu,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t,
+                 r.t_run, phase_name(static_cast<ehservo::NodePhase>(r.phase)),
+                 ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)),
+                 static_cast<unsigned long long>(r.faults), r.x1d, r.x1, r.x2, r.p1, r.p2, r.u, r.e, r.rho, r.z1, r.z2,
+                 r.z3, r.latency_us);
+    ++written_;
+  }
+
+  std::string path_;
+  std::FILE* file_ = nullptr;
+  ehservo::SpscRing<TelemetryRow> ring_{kRingRows};
+  std::thread writer_;
+  std::atomic<bool> closing_{false};
+  std::atomic<std::uint64_t> dropped_{0};
+  std::uint64_t written_ = 0;  // the writer's; read after close()
+};
