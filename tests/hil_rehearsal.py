@@ -7,7 +7,10 @@ the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
 1. track_then_kill_rig: `ehservo rig` and `ehservo-rt` on vcan0 track Case 2's
    trajectory; then the rig is killed (SIGKILL: no goodbye on the bus) and the
    controller must drive the valve to its safe state.
-2. stop_controller (SIGTERM, then SIGHUP): the controller is stopped while running;
+2. kill_controller: the controller dies (SIGKILL: no safe state, no goodbye); the
+   valve, watching its heartbeat on the rig's own clock (0x1016), must fail safe and
+   send EMCY 0x8130.
+3. stop_controller (SIGTERM, then SIGHUP): the controller is stopped while running;
    it must send the safe state until the rig's valve reports DISABLED, and exit 0.
 
 Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
@@ -147,6 +150,38 @@ def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> d
     }
 
 
+def kill_controller(rig: Path, results: Path, node_ids, track_s: float, controller_id: int) -> dict:
+    recorder = BusRecorder(results / "bus_kill_controller.asc")
+    rig_proc = start_rig(rig)
+    valve_emcy = 0x080 + node_ids[0]
+    try:
+        ready = rig_ready(recorder, node_ids, 120)
+        rt = start_controller(rig, 600.0, results / "telemetry_kill_controller.csv")
+        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        time.sleep(track_s)
+        rt.send_signal(signal.SIGKILL)
+        rt.wait()
+        tripped = recorder.wait_for(lambda f: f[1] == valve_emcy and f[2][:2] == b"\x30\x81", 30)
+        rig_proc.send_signal(signal.SIGINT)
+        rig_out, _ = rig_proc.communicate(timeout=60)
+    finally:
+        for p in (rig_proc, rt):
+            if p.poll() is None:
+                p.kill()
+        recorder.close()
+    frames = recorder.frames
+    last_heartbeat = max((f[0] for f in frames if f[1] == 0x700 + controller_id), default=None)
+    emcy = next((f for f in frames if f[1] == valve_emcy and f[2][:2] == b"\x30\x81"), None)
+    return {
+        "rig_ready": ready,
+        "controller_reached_running": running,
+        "valve_emcy_8130": tripped,
+        "emcy_error_register": emcy[2][2] if emcy else None,
+        "silent_s_before_emcy": emcy[0] - last_heartbeat if emcy and last_heartbeat else None,
+        "rig_output": rig_out,
+    }
+
+
 def stop_controller(rig: Path, results: Path, node_ids, track_s: float, signum: int) -> dict:
     name = signal.Signals(signum).name
     recorder = BusRecorder(results / f"bus_{name.lower()}_controller.asc")
@@ -195,6 +230,8 @@ def main() -> int:
     started = time.monotonic()
     out = {
         "track_then_kill_rig": track_then_kill_rig(args.rig, args.results, node_ids, args.track_s),
+        "kill_controller": kill_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0),
+                                           can_map["bus"]["controller_node_id"]),
         "stop_controller": {name: stop_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0),
                                                   getattr(signal, name)) for name in ("SIGTERM", "SIGHUP")},
         "wall_s": time.monotonic() - started,

@@ -231,6 +231,16 @@ def test_a_stall_of_400_ms_latches_at_the_first_tick_after_it():
     assert latched == {"stall"} | {f"heartbeat_{d}" for d in DEVICE_OF}
     assert {e[0] for e in result["emcy"]} <= {ONSET, ONSET + 1}
     assert result["counters"]["discarded"] > 0
+    # and the valve, watching the controller's heartbeat on its own clock (0x1016), failed safe too
+    [(now, silent)] = result["rig"].consumer_trips
+    assert silent > MAP["valve"]["consumer_heartbeat_time_s"] and result["rig"].valve_state.startswith("FAULT")
+    valve_emcy = [e for e in result["rig"].emcy_sent if e[1] == 0x080 + MAP["valve"]["node_id"]]
+    assert [code for *_, code in valve_emcy] == [0x8130]
+
+
+def test_a_stall_shorter_than_the_valves_consumer_time_does_not_trip_it():
+    result = run_in_process(RIG, 1.1, stalls=[(1.0, 10)])
+    assert result["rig"].consumer_trips == [] and result["rig"].emcy_sent == []
 
 
 def test_bus_errors_below_error_passive_are_counted_not_latched():

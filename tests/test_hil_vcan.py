@@ -86,6 +86,17 @@ def test_killing_the_rig_drives_the_controller_to_safe_state_within_the_configur
     assert r["controller_exit"] == 4 and "did not report its safe state" in r["controller_output"]
 
 
+def test_a_killed_controller_leaves_the_valve_failing_safe_on_its_own_heartbeat_consumer(rehearsal):
+    r = rehearsal["kill_controller"]
+    assert r["rig_ready"] and r["controller_reached_running"], r["rig_output"]
+    assert r["valve_emcy_8130"], r["rig_output"]  # the valve's heartbeat error, on the bus
+    assert r["emcy_error_register"] == 0x11
+    # not before its consumer time (0x1016), measured on the bus from the controller's last heartbeat
+    # (the rig checks every 5 ms of its own clock; the figure is in build/test-artifacts/hil/hil.json)
+    assert r["silent_s_before_emcy"] > rehearsal["rig"].can_map()["valve"]["consumer_heartbeat_time_s"]
+    assert "valve FAULT_HOLD" in r["rig_output"]  # its fail-safe state: the spool centred
+
+
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
 def test_a_stopped_controller_exits_once_the_valve_reports_disabled(rehearsal, signame):
     r = rehearsal["stop_controller"][signame]

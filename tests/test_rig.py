@@ -381,3 +381,34 @@ def test_rig_cli_help_lists_every_fault_kind(capsys):
     text = " ".join(capsys.readouterr().out.split())
     for kind in rig.FAULT_KINDS:
         assert kind in text, kind
+
+
+def test_random_sdo_frames_never_kill_the_rig_and_it_still_serves(rig_config):
+    # The issue as measured: an exception escaping canopen's SDO server ended the rig's process.
+    import random
+
+    rng = random.Random(3)
+    channel = f"rig-sdo-fuzz-{id(rig_config)}"
+    peer, bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    try:
+        with rig.SimulatedRig(rig_config, bus) as sim:
+            ids = [0x600 + rig_config.can_map()[d]["node_id"] for d in rig.DEVICES]
+            for _ in range(400):
+                peer.send(can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
+                                      data=bytes(rng.randrange(256) for _ in range(8))))
+                sim.poll(0)
+            assert sim.record.frame_errors, "the premise: some of these frames made canopen raise"
+            assert all(cob in ids for _, cob, _ in sim.record.frame_errors)
+            # and it serves a well-formed expedited upload of the valve's device type (0x1000) after them
+            while peer.recv(0) is not None:
+                pass
+            valve = rig_config.can_map()["valve"]["node_id"]
+            peer.send(can.Message(arbitration_id=0x600 + valve, is_extended_id=False,
+                                  data=bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])))
+            sim.poll(0)
+            answer = peer.recv(1.0)
+            assert answer.arbitration_id == 0x580 + valve and answer.data[0] == 0x43
+            assert int.from_bytes(answer.data[4:8], "little") == 0x198  # CiA 408
+    finally:
+        peer.shutdown()
+        bus.shutdown()

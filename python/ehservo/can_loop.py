@@ -131,6 +131,7 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
             for k in range(ticks):
                 ahead += jumps.get(k, 0)
                 t = (k + ahead) * period
+                rig.advance_clock(t)  # the valve's heartbeat consumer: on the node's clock, stalls included
                 if schedule.get(k) == "before_receive":
                     node.reset_faults(t)
                 if k in read_failing:

@@ -41,7 +41,7 @@ def run_cli(*, config: str, channel: Optional[str] = None, interface: str = "soc
         raise RigError(f"cannot open CAN interface '{channel}' ({interface}): {exc}") from None
     previous = {}
     try:
-        with SimulatedRig(rig_config, bus, log=log, faults=specs) as rig:
+        with SimulatedRig(rig_config, bus, log=log, faults=specs, watch_controller_in_real_time=True) as rig:
             if threading.current_thread() is threading.main_thread():
                 for signum in (signal.SIGINT, signal.SIGTERM):
                     previous[signum] = signal.signal(signum, lambda *_: rig.request_stop())

@@ -132,6 +132,9 @@ def check_device_eds(device: str, od, params: dict, *, eds_path: str, rig_path: 
     if device == "valve":
         problems += _check_pdo(od, eds_path, rig_path, device, "RPDO1", layout["rpdo"], layout["rpdo_dlc"],
                                params["rpdo_cob_id"], params["node_id"])
+    if device == "valve" and 0x1016 not in od:
+        problems.append(f"{eds_path}: no [1016] consumer heartbeat time, but {rig_path} [valve] "
+                        f"consumer_heartbeat_time_s = {params['consumer_heartbeat_time_s']:g} must be set there")
     if 0x1017 not in od:
         problems.append(f"{eds_path}: no [1017] producer heartbeat time, but {rig_path} [{device}] "
                         f"heartbeat_period_s = {params['heartbeat_period_s']:g}")

@@ -37,6 +37,7 @@ position itself (the rig scenario has no noise).
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Optional
@@ -87,6 +88,8 @@ class RigRecord:
     emcy_sent: list = field(default_factory=list)  # (t_s, cob_id, error code)
     emcy_received: list = field(default_factory=list)  # (t_s, cob_id, error code, error register, vendor bytes)
     controller_heartbeats: int = 0
+    consumer_trips: list = field(default_factory=list)  # (clock s, silent for s): the valve's 0x1016 tripped
+    frame_errors: list = field(default_factory=list)  # (t_s, cob_id, error) a frame canopen failed on, survived
     ignored: list = field(default_factory=list)  # (t_s, cob_id, why) frames the rig did not act on
     garbage: list = field(default_factory=list)  # dicts: t_s, id, dlc, remote, extended, node_sees
     error_frames: list = field(default_factory=list)  # (t_s, error class) injected
@@ -111,11 +114,19 @@ class SimulatedRig:
     on (their boot-up messages go out). start_position_m: where the piston stands
     when the rig starts (default: the scenario's initial_state.position_m); a
     machine starts wherever it was left, the controller must cope.
+
+    The valve's heartbeat consumer (its 0x1016, commissioned from rig.toml
+    [valve] consumer_heartbeat_time_s) watches the controller on a clock of its
+    own, not on SYNC, which stops with the controller:
+    watch_controller_in_real_time starts a thread on the monotonic clock (for
+    a real bus, ``ehservo rig``); otherwise the caller advances that clock with
+    advance_clock(now_s) (the in-process loop, deterministic).
     """
 
     def __init__(self, rig_config, bus: can.BusABC, *, log: Optional[str | Path] = None,
                  devices: Iterable[str] = DEVICES, eds_dir: Optional[str | Path] = None,
-                 faults: Iterable[str | FaultSpec] = (), start_position_m: Optional[float] = None):
+                 faults: Iterable[str | FaultSpec] = (), start_position_m: Optional[float] = None,
+                 watch_controller_in_real_time: bool = False):
         devices = tuple(devices)
         for d in devices:
             if d not in DEVICES:
@@ -137,6 +148,10 @@ class SimulatedRig:
         self._syncs = 0
         self._stop = threading.Event()
         self._log = None
+        self._lock = threading.RLock()  # frames and the consumer's clock, one at a time
+        self._last_controller_heartbeat: Optional[float] = None
+        self._clock_now = 0.0  # the caller's clock, without watch_controller_in_real_time
+        self._clock = time.monotonic if watch_controller_in_real_time else (lambda: self._clock_now)
 
         self.network = RigNetwork(bus, self._send)
         self.devices: dict[str, Device] = {}
@@ -170,6 +185,10 @@ class SimulatedRig:
             if self.faults.power_on_sync(dev.name) == 0:
                 self._power_on(dev)
         self.faults.booted = True
+        self._watchdog = None
+        if watch_controller_in_real_time:
+            self._watchdog = threading.Thread(target=self._watch_controller, name="valve 0x1016", daemon=True)
+            self._watchdog.start()
 
     # -- time, stop, log ---------------------------------------------------------
 
@@ -193,6 +212,9 @@ class SimulatedRig:
     def close(self) -> None:
         """Stops the rig and closes the bus log (flushed). The bus stays open: it is the caller's."""
         self._stop.set()
+        if self._watchdog is not None:
+            self._watchdog.join()
+            self._watchdog = None
         if self._log is not None:
             self._log.stop()
             self._log = None
@@ -243,6 +265,15 @@ class SimulatedRig:
         return processed
 
     def _receive(self, msg: can.Message) -> None:
+        with self._lock:
+            try:
+                self._dispatch(msg)
+            except Exception as exc:  # noqa: BLE001 - canopen's handlers raise on frames they cannot serve
+                # A real device answers a bad request (an SDO abort) or ignores it; it does not die. So
+                # does the rig: the frame is counted with what went wrong, and the next one is served.
+                self.record.frame_errors.append((self.t_s, msg.arbitration_id, f"{type(exc).__name__}: {exc}"))
+
+    def _dispatch(self, msg: can.Message) -> None:
         self.record.frames_received += 1
         self._logged(msg, is_rx=True)
         cob_id = msg.arbitration_id
@@ -264,6 +295,48 @@ class SimulatedRig:
 
     def _on_controller_heartbeat(self, cob_id: int, data: bytes, timestamp: float) -> None:
         self.record.controller_heartbeats += 1
+        self._last_controller_heartbeat = self._clock()
+
+    # -- the valve's heartbeat consumer (0x1016) ------------------------------------
+
+    def _consumer_time_s(self) -> float:
+        """The valve's consumer heartbeat time for the controller, from its 0x1016.1 (0: not watching)."""
+        valve = self.devices.get("valve")
+        if valve is None or not valve.powered:
+            return 0.0
+        entry = valve.node.read(0x1016, 1)
+        watched, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+        return ms / 1000 if watched == self._controller_id else 0.0
+
+    def _check_heartbeat_consumer(self, now_s: float) -> None:
+        """The valve's heartbeat consumer at time now_s of its clock (monitoring starts with the first
+        controller heartbeat, CiA 301): silent longer than its 0x1016 time, the valve drops to its
+        fail-safe state (FAULT_HOLD, spool centred), writes its status word and sends EMCY 0x8130."""
+        with self._lock:
+            limit = self._consumer_time_s()
+            last = self._last_controller_heartbeat
+            if not limit or last is None or now_s - last <= limit:
+                return
+            self._last_controller_heartbeat = None  # tripped: monitoring again from the next heartbeat
+            self.record.consumer_trips.append((now_s, now_s - last))
+            if not self._dsm.state.is_fault:
+                self._dsm.fault()
+                self._write_valve_status()
+            valve = self.devices["valve"]
+            valve.node.write(0x1001, 0, 0x11)  # error register: generic + communication
+            self._emcy(valve, 0x8130, 0x11)  # heartbeat error
+
+    def advance_clock(self, now_s: float) -> None:
+        """Without watch_controller_in_real_time: the consumer's clock is now at now_s (s, any origin,
+        never going back), and the valve checks the controller's heartbeat against it."""
+        if self._watchdog is not None:
+            raise RigError("this rig watches the controller in real time: its clock is the monotonic clock")
+        self._clock_now = float(now_s)
+        self._check_heartbeat_consumer(self._clock_now)
+
+    def _watch_controller(self) -> None:
+        while not self._stop.wait(0.005):
+            self._check_heartbeat_consumer(self._clock())
 
     def _on_emcy(self, cob_id: int, data: bytes, timestamp: float) -> None:
         payload = bytes(data) + bytes(8 - len(data))
@@ -281,6 +354,10 @@ class SimulatedRig:
         dev.syncs_since_heartbeat = 0
         self.record.nmt[dev.name] = dev.nmt_state
         if dev.name == "valve":
+            # Commissioned (kept in its non-volatile memory, 0x1010): its consumer heartbeat watches the
+            # controller, whatever resets its object dictionary.
+            ms = round(float(self.can_map["valve"]["consumer_heartbeat_time_s"]) * 1000)
+            dev.node.write(0x1016, 1, self._controller_id << 16 | ms)
             self._dsm.boot()
             self._valve_rpdo = None
             self._write_valve_status()

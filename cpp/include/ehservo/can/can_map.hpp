@@ -79,6 +79,7 @@ struct ValveParams {
   int rpdo_cob_id = 0;
   Scalar full_scale_command = 10.0;  // u at 16384 counts (100 %)
   Scalar plausible_spool_max = 1.05;  // |actual| ≤ this × full scale
+  Scalar consumer_heartbeat_time_s = 0.15;  // its 0x1016: the controller silent this long, it fails safe
 
   template <class V>
   void visit(V& v) {
@@ -86,6 +87,7 @@ struct ValveParams {
     v("rpdo_cob_id", rpdo_cob_id);
     v("full_scale_command", full_scale_command);
     v("plausible_spool_max", plausible_spool_max);
+    v("consumer_heartbeat_time_s", consumer_heartbeat_time_s);
   }
 };
 

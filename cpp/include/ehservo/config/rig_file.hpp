@@ -105,6 +105,12 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
     v.fail("valve.tpdo_dlc", std::to_string(m.valve.device.tpdo_dlc) + " must be 4 (status word + actual spool)");
   v.positive("valve.full_scale_command", m.valve.full_scale_command);
   v.positive("valve.plausible_spool_max", m.valve.plausible_spool_max);
+  // CiA 301: a consumer time shorter than the producer's period trips on a healthy bus.
+  v.greater("valve.consumer_heartbeat_time_s", m.valve.consumer_heartbeat_time_s, "bus.heartbeat_period_s",
+            b.heartbeat_period_s);
+  if (!(m.valve.consumer_heartbeat_time_s * 1000 <= 65535))
+    v.fail("valve.consumer_heartbeat_time_s", detail::format_real(m.valve.consumer_heartbeat_time_s) +
+                                                  " s does not fit 0x1016's 16-bit time in ms");
   validate_signal(v, "position_sensor.position", m.position_sensor.position, m.position_sensor.device.tpdo_dlc);
   validate_signal(v, "position_sensor.velocity", m.position_sensor.velocity, m.position_sensor.device.tpdo_dlc);
   validate_signal(v, "pressure_p1.pressure", m.pressure_p1.pressure, m.pressure_p1.device.tpdo_dlc);
