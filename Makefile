@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz fuzz-long test-python vm-prepare bench setup setup-system deb
+.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz fuzz-long test-python vm-prepare bench bench-soak setup setup-system deb
 
 OUT ?= out
 
@@ -79,6 +79,10 @@ fuzz-long:
 # The benchmarks: bench/results.json and bench/results.md (about 5 minutes).
 bench: setup
 	.venv/bin/python bench/run_bench.py
+
+# The 1 h soak of ehservo-rt --sim at 1 kHz with telemetry on: bench/soak.{json,md}.
+bench-soak: setup
+	.venv/bin/python bench/soak.py --duration 3600
 
 test-python:
 	.venv/bin/python -m pytest

@@ -6,7 +6,8 @@ over repeated runs on this machine in this run:
 
 * the control step of every controller and one plant derivative: Google
   Benchmark ns per call, and callgrind instructions per step (repeatable on a
-  noisy machine: (Ir(11000 steps) - Ir(1000 steps)) / 10000);
+  noisy machine: (Ir(11000 steps) - Ir(1000 steps)) / 10000); the same for
+  one period of the CAN node (its checks and the controller's step);
 * one full Case 2 run through the Python API: wall time and real-time factor;
 * the same Case 2 closed loop as a user would write it without ehservo
   (bench/baselines.py: NumPy controller with SciPy solve_ivp, and a NumPy RK4
@@ -59,7 +60,8 @@ def build() -> None:
     log("building build/bench (Release)")
     run(["cmake", "-S", ROOT, "-B", BUILD, "-G", "Ninja", "-DCMAKE_BUILD_TYPE=Release", "-DEHSERVO_BUILD_TESTS=OFF",
          "-DEHSERVO_BUILD_BENCH=ON"])
-    run(["cmake", "--build", BUILD, "--target", "bench_steps", "callgrind_steps", "ehservo-rt-counting", "ehservo-rt"])
+    run(["cmake", "--build", BUILD, "--target", "bench_steps", "callgrind_steps", "callgrind_node", "ehservo-rt-counting",
+         "ehservo-rt"])
 
 
 def google_benchmark(repetitions: int, quick: bool) -> dict:
@@ -77,8 +79,10 @@ def google_benchmark(repetitions: int, quick: bool) -> dict:
 
 
 def callgrind_ir(name: str, steps: int) -> int:
+    """Instructions of one driver run: `node` is callgrind_node (N node periods), the rest callgrind_steps."""
     out = BUILD / f"callgrind.{name.replace('+', '_')}.{steps}.out"
-    run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", BUILD / "callgrind_steps", name, steps])
+    driver = [BUILD / "callgrind_node"] if name == "node" else [BUILD / "callgrind_steps", name]
+    run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", *driver, steps])
     for line in out.read_text().splitlines():
         if line.startswith(("summary:", "totals:")):
             out.unlink()
@@ -92,7 +96,7 @@ def callgrind(quick: bool) -> dict:
     log("callgrind: instructions per step")
     lo, hi = (100, 200) if quick else (1000, 11000)
     return {name: (callgrind_ir(name, hi) - callgrind_ir(name, lo)) / (hi - lo)
-            for name in STEP_NAMES + ["derivative"]}
+            for name in STEP_NAMES + ["derivative", "node"]}
 
 
 def case2_runs(repetitions: int, quick: bool) -> dict:
@@ -295,6 +299,8 @@ def markdown(r: dict) -> str:
         key = f"step/{name}" if name != "derivative" else "plant/derivative"
         g = r["google_benchmark"][key]
         lines.append(f"| {key} | {f(g['median'])} | {f(g['min'])}–{f(g['max'])} | {f(r['callgrind_ir_per_step'][name])} |")
+    lines.append(f"| node period (rig.toml: receive the TPDOs, tick with C1's step and every check) | | | "
+                 f"{f(r['callgrind_ir_per_step']['node'])} |")
     c = r["case2"]
     lines += ["", "## Case 2 (10 s at 10 kHz) and the baselines", "",
               f"- ehservo, one full run: {f(c['case2_run_s']['median'] * 1e3, ' ms')} median "

@@ -176,7 +176,9 @@ class ControllerNode {
   // The network as a plain struct, the trajectory to follow, the controller.
   // Allocates nothing, here or later.
   ControllerNode(const CanMap& map, const TrajectoryParams& trajectory, Controller controller) noexcept
-      : map_(map), trajectory_(trajectory), controller_(std::move(controller)) {}
+      : map_(map), trajectory_(trajectory), controller_(std::move(controller)) {
+    for (int d = 0; d < kNodeDeviceCount; ++d) node_ids_[d] = static_cast<std::uint8_t>(device(d).node_id);
+  }
 
   // Arms every timer at t and begins from boot-up. Faults already latched
   // stay latched: only reset_faults() clears them.
@@ -204,11 +206,7 @@ class ControllerNode {
       ++counters_.unknown;
       return;
     }
-    const int device = device_of(f.id);
-    if (device >= 0) {
-      if (f.id == canopen::heartbeat_cob_id(node_id(device))) return on_heartbeat(device, f, t);
-      return on_device_emcy(device, f);
-    }
+    // The TPDOs first: they are what every period brings.
     if (f.id == static_cast<std::uint32_t>(map_.valve.device.tpdo_cob_id)) {
       if (!expect(f, 4)) return;
       valve_ = cia408::decode_status(canopen::get_u16(f, 0));
@@ -248,6 +246,10 @@ class ControllerNode {
       if (!map_.pressure_p2.pressure.plausible(y_.p2_pa)) latch(kFaultImplausibleP2);
       refreshed(kDeviceP2);
       return;
+    }
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      if (f.id == canopen::heartbeat_cob_id(node_ids_[d])) return on_heartbeat(d, f, t);
+      if (f.id == canopen::emcy_cob_id(node_ids_[d])) return on_device_emcy(d, f);
     }
     ++counters_.unknown;
   }
@@ -360,15 +362,8 @@ class ControllerNode {
       default: return map_.pressure_p2.device;
     }
   }
-  std::uint8_t node_id(int d) const noexcept { return static_cast<std::uint8_t>(device(d).node_id); }
+  std::uint8_t node_id(int d) const noexcept { return node_ids_[d]; }
   std::uint8_t own_id() const noexcept { return static_cast<std::uint8_t>(map_.bus.controller_node_id); }
-
-  // The device whose heartbeat or EMCY this COB-ID is, or −1.
-  int device_of(std::uint32_t id) const noexcept {
-    for (int d = 0; d < kNodeDeviceCount; ++d)
-      if (id == canopen::heartbeat_cob_id(node_id(d)) || id == canopen::emcy_cob_id(node_id(d))) return d;
-    return -1;
-  }
 
   void begin(Scalar t) noexcept {
     phase_ = NodePhase::kStartup;
@@ -589,6 +584,7 @@ class ControllerNode {
   static constexpr Scalar kNever = -1e300;
 
   CanMap map_;
+  std::uint8_t node_ids_[kNodeDeviceCount] = {};
   TrajectoryParams trajectory_;
   Controller controller_;
   TrajectoryApproach approach_;
