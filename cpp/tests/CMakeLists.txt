@@ -63,6 +63,7 @@ ehservo_add_test(ehservo_unit_tests
     test_turning_phasor.cpp
     test_trajectory_approach.cpp
     test_spsc_ring.cpp
+    test_sdo_client.cpp
   LIBS ehservo::ehservo Threads::Threads)
 
 ehservo_add_test(ehservo_config_tests
