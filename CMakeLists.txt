@@ -62,6 +62,12 @@ target_include_directories(ehservo_config SYSTEM INTERFACE ${EHSERVO_TOMLPLUSPLU
 target_compile_definitions(ehservo_config INTERFACE TOML_HEADER_ONLY=1 TOML_ENABLE_FORMATTERS=0)
 target_link_libraries(ehservo_config INTERFACE ehservo::ehservo)
 
+# Test support shared by the C++ tests, the fuzzer and the benchmark drivers
+# (cpp/testing/): never installed, never part of the library.
+add_library(ehservo_testing INTERFACE)
+target_include_directories(ehservo_testing INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/cpp/testing)
+target_link_libraries(ehservo_testing INTERFACE ehservo::ehservo)
+
 if(EHSERVO_BUILD_RT)
   add_executable(ehservo-rt apps/ehservo_rt.cpp)
   target_link_libraries(ehservo-rt PRIVATE ehservo::config Threads::Threads)
@@ -81,7 +87,7 @@ endif()
 
 if(EHSERVO_BUILD_FUZZ)
   add_executable(fuzz_controller_node cpp/fuzz/fuzz_controller_node.cpp)
-  target_link_libraries(fuzz_controller_node PRIVATE ehservo::config)
+  target_link_libraries(fuzz_controller_node PRIVATE ehservo::config ehservo_testing)
   target_compile_definitions(fuzz_controller_node PRIVATE
     EHSERVO_RIG_FILE="${PROJECT_SOURCE_DIR}/firmware_config/rig/rig.toml")
   target_compile_options(fuzz_controller_node PRIVATE -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all)
@@ -95,7 +101,7 @@ if(EHSERVO_BUILD_BENCH)
   add_executable(callgrind_steps cpp/bench/callgrind_steps.cpp)
   target_link_libraries(callgrind_steps PRIVATE ehservo::config)
   add_executable(callgrind_node cpp/bench/callgrind_node.cpp)
-  target_link_libraries(callgrind_node PRIVATE ehservo::config)
+  target_link_libraries(callgrind_node PRIVATE ehservo::config ehservo_testing)
   # ehservo-rt counting every operator new in its loop.
   add_executable(ehservo-rt-counting apps/ehservo_rt.cpp)
   target_link_libraries(ehservo-rt-counting PRIVATE ehservo::config Threads::Threads)

@@ -193,6 +193,7 @@ int main(int argc, char** argv) {
       ids.push_back(static_cast<std::uint32_t>(d->tpdo_cob_id));
       ids.push_back(canopen::heartbeat_cob_id(static_cast<std::uint8_t>(d->node_id)));
       ids.push_back(canopen::emcy_cob_id(static_cast<std::uint8_t>(d->node_id)));  // the devices' own EMCYs
+      ids.push_back(canopen::sdo_response_cob_id(static_cast<std::uint8_t>(d->node_id)));  // configuration
     }
     const std::string err = bus->open(interface, ids);
     if (!err.empty()) {
@@ -369,7 +370,7 @@ int main(int argc, char** argv) {
     std::printf("node: phase %s; received %llu, sent %llu, dropped %llu, tx busy %llu, read limit hit %llu, "
                 "malformed %llu, unknown %llu, error frames %llu (bus errors %llu), discarded %llu, device EMCY "
                 "%llu, transport errors %llu, EMCY %llu, faults %llu\n",
-                phase_name(node->phase()), ull(c.received), ull(c.sent), ull(c.dropped), ull(tx_busy),
+                name(node->phase()), ull(c.received), ull(c.sent), ull(c.dropped), ull(tx_busy),
                 ull(read_limit_hits), ull(c.malformed), ull(c.unknown), ull(c.error_frames), ull(c.bus_errors),
                 ull(c.discarded), ull(c.device_emcy), ull(bus_errors), ull(c.emcy_sent), ull(c.faults));
     for (int i = 0; i < kNodeFaultCount; ++i) {
@@ -377,6 +378,16 @@ int main(int argc, char** argv) {
       std::printf("fault latched: %s (EMCY 0x%04X)", kNodeFaults[i].name, kNodeFaults[i].emcy_code);
       if (i >= kFaultDeviceEmcy && i < kFaultDeviceEmcy + kNodeDeviceCount)
         std::printf(": the device sent EMCY 0x%04X", c.device_emcy_code[i - kFaultDeviceEmcy]);
+      if (i >= kFaultConfiguration && i < kFaultConfiguration + kNodeDeviceCount) {
+        const ConfigFailure& cf = node->configuration_failure(i - kFaultConfiguration);
+        std::printf(": refused to enable: object 0x%04X.%u (%s): ", cf.step.index, cf.step.sub, cf.step.what);
+        if (cf.kind == ConfigFailure::kMismatch)
+          std::printf("read 0x%08X, the rig file says 0x%08X", cf.read, cf.step.value);
+        else if (cf.kind == ConfigFailure::kAbort)
+          std::printf("SDO abort 0x%08X (%s)", cf.abort_code, canopen::sdo_abort_name(cf.abort_code));
+        else
+          std::printf("no answer within bus.sdo_timeout_s = %g s", rig.can.bus.sdo_timeout_s);
+      }
       std::printf("\n");
     }
   }

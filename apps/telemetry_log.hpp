@@ -25,15 +25,6 @@ struct TelemetryRow {
   std::uint64_t faults;
 };
 
-inline const char* phase_name(ehservo::NodePhase p) {
-  switch (p) {
-    case ehservo::NodePhase::kStartup: return "startup";
-    case ehservo::NodePhase::kEnabling: return "enabling";
-    case ehservo::NodePhase::kRunning: return "running";
-    default: return "safe";
-  }
-}
-
 class TelemetryLog {
  public:
   static constexpr std::size_t kRingRows = 1 << 14;  // 16 s at 1 kHz: 2.3 MB
@@ -83,7 +74,7 @@ class TelemetryLog {
 
   void write(const TelemetryRow& r) {
     std::fprintf(file_, "%.6f,%.6f,%s,%s,%llu,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t,
-                 r.t_run, phase_name(static_cast<ehservo::NodePhase>(r.phase)),
+                 r.t_run, ehservo::name(static_cast<ehservo::NodePhase>(r.phase)),
                  ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)),
                  static_cast<unsigned long long>(r.faults), r.x1d, r.x1, r.x2, r.p1, r.p2, r.u, r.e, r.rho, r.z1, r.z2,
                  r.z3, r.latency_us);

@@ -32,15 +32,6 @@ py::list frames_list(const NodeFrames& frames) {
   return out;
 }
 
-const char* phase_name(NodePhase p) {
-  switch (p) {
-    case NodePhase::kStartup: return "startup";
-    case NodePhase::kEnabling: return "enabling";
-    case NodePhase::kRunning: return "running";
-    default: return "safe";
-  }
-}
-
 }  // namespace
 
 void bind_can(py::module_& m) {
@@ -99,11 +90,36 @@ void bind_can(py::module_& m) {
            "The process is ending: every tick sends the safe state from now on; safe_confirmed tells once the "
            "valve reports DISABLED.")
       .def_property_readonly("safe_confirmed", &ControllerNode::safe_confirmed)
+      .def(
+          "configuration_failure",
+          [](const ControllerNode& n, const std::string& device) -> py::object {
+            const char* names[kNodeDeviceCount] = {"valve", "position_sensor", "pressure_p1", "pressure_p2"};
+            for (int d = 0; d < kNodeDeviceCount; ++d) {
+              if (device != names[d]) continue;
+              const ConfigFailure& f = n.configuration_failure(d);
+              if (f.kind == ConfigFailure::kNone) return py::none();
+              py::dict out;
+              out["kind"] = f.kind == ConfigFailure::kMismatch ? "mismatch" : f.kind == ConfigFailure::kAbort ? "abort"
+                                                                                                             : "timeout";
+              out["index"] = f.step.index;
+              out["subindex"] = f.step.sub;
+              out["what"] = f.step.what;
+              out["expected"] = f.step.value;
+              out["read"] = f.read;
+              out["abort_code"] = f.abort_code;
+              out["abort"] = canopen::sdo_abort_name(f.abort_code);
+              return out;
+            }
+            throw py::key_error("no device '" + device + "'");
+          },
+          py::arg("device"),
+          "How the device's start-up configuration failed (None: it did not): kind (mismatch, abort, timeout), "
+          "the object, what the rig file expects and what was read, the SDO abort code and its name.")
       .def("write_failed", &ControllerNode::write_failed,
            "Tells the node a frame could not be sent: latches transport_write.")
       .def("read_failed", &ControllerNode::read_failed,
            "Tells the node a transport read failed: read_error_limit of them in a row latch transport_read.")
-      .def_property_readonly("phase", [](const ControllerNode& n) { return phase_name(n.phase()); })
+      .def_property_readonly("phase", [](const ControllerNode& n) { return name(n.phase()); })
       .def_property_readonly("nmt_state", [](const ControllerNode& n) { return static_cast<int>(n.nmt_state()); },
                              "The node's own NMT state, as its heartbeat sends it (0x00 boot-up, 0x05 operational).")
       .def_property_readonly("error_register", &ControllerNode::error_register,
@@ -135,6 +151,7 @@ void bind_can(py::module_& m) {
                                d["device_emcy"] = c.device_emcy;
                                d["read_errors"] = c.read_errors;
                                d["nmt_starts"] = c.nmt_starts;
+                               d["sdo_transfers"] = c.sdo_transfers;
                                d["emcy_sent"] = c.emcy_sent;
                                d["faults"] = c.faults;
                                d["syncs"] = c.syncs;

@@ -39,8 +39,11 @@ EMCY_CLASS = {"heartbeat": (0x8130, 0x11), "stale": (0x8250, 0x11), "not_operati
               "device_emcy": (0xFF10, 0x81), "implausible": (0xFF01, 0x81), "valve_fault": (0xFF02, 0x21),
               "valve_not_active": (0xFF02, 0x21), "error_passive": (0x8120, 0x11), "bus_off": (0x8140, 0x11),
               "enable_timeout": (0xFF03, 0x81), "transport": (0x8110, 0x11), "command_not_finite": (0x6100, 0x01),
-              "stall": (0x8110, 0x11), "spool_following": (0xFF04, 0x21), "position_following": (0xFF05, 0x81)}
+              "stall": (0x8110, 0x11), "spool_following": (0xFF04, 0x21), "position_following": (0xFF05, 0x81),
+              "configuration": (0xFF06, 0x81)}
 DEVICE_OF = {"valve": "valve", "position": "position_sensor", "p1": "pressure_p1", "p2": "pressure_p2"}
+# The first running tick of a run without faults: after the devices' configuration by SDO and the valve's walk.
+RUNNING_FROM = int(np.argmax(run_in_process(RIG, 0.1)["phase"] == "running"))
 
 
 def emcy_class(fault):
@@ -114,6 +117,14 @@ def position_following_bound(result, fault):
     return k, k
 
 
+def sdo_timeout_bound(result, fault):
+    """A device that never answers: its first SDO request goes out with tick 0 and times out at the first
+    tick later than sdo_timeout_s (+1: the comparison of floats may round either way); it fails before its
+    heartbeat timeout would."""
+    n = periods(MAP["bus"]["sdo_timeout_s"])
+    return n, n + 1
+
+
 def enable_bound(result, fault):
     """Enable timeout: enabling starts at tick 0 (NMT start); latched at the first t > enable_timeout_s."""
     n = periods(MAP["bus"]["enable_timeout_s"])
@@ -141,7 +152,7 @@ CASES = [
     ("valve_not_active", {"faults": ["valve-not-ready@1.0"]}, 1.1, next_tick_bound),  # drops to INIT
     ("error_passive", {"faults": ["error-passive@1.0"]}, 1.1, next_tick_bound),
     ("bus_off", {"faults": ["bus-off@1.0"]}, 1.1, next_tick_bound),
-    ("heartbeat_p2", {"devices": ("valve", "position_sensor", "pressure_p1")}, 0.3, heartbeat_bound),
+    ("configuration_p2", {"devices": ("valve", "position_sensor", "pressure_p1")}, 0.14, sdo_timeout_bound),
     ("enable_timeout", {"faults": ["valve-not-ready@0"]}, 2.1, enable_bound),
     ("transport_write", {"transport_failures": [1.0]}, 1.1, next_tick_bound),
     ("transport_read", {"read_failures": [(ONSET - READ_LIMIT + 1 + i) * H for i in range(READ_LIMIT)]}, 1.1,
@@ -150,7 +161,7 @@ CASES = [
     ("spool_following", {"faults": ["implausible:valve=5.0@1.0"]}, 1.1, spool_following_bound),
     ("position_following", {"faults": ["implausible:position_sensor=0.008@1.0"]}, 1.3, position_following_bound),
 ]
-IDS = ["heartbeat_p2-never-speaks" if "devices" in c[1] else c[0] for c in CASES]
+IDS = ["p2-never-speaks" if "devices" in c[1] else c[0] for c in CASES]
 EXPECTED_VALVE = {"valve_fault": "FAULT_DISABLED", "enable_timeout": "INIT", "valve_not_active": "INIT"}
 # Faults a cause latches together with the one under test, in the same tick.
 ALSO = {"valve_fault": ["device_emcy_valve"]}  # the valve's EMCY 0x5000 comes with its fault state
@@ -186,10 +197,10 @@ def test_fault_is_detected_in_time_and_latches_the_safe_state(fault, kw, duratio
     assert lo <= k <= hi, f"{fault} detected at tick {k}, rig.toml bounds it to [{lo}, {hi}]"
     phase, cw, sp = result["phase"], result["control_word"], result["setpoint_counts"]
     # until then the node ran (or was enabling, if the fault is that it cannot run)
-    if fault != "enable_timeout" and "devices" not in kw:
-        assert np.all(phase[4:k] == "running") and np.all(cw[4:k] == ACTIVE)
+    if fault not in ("enable_timeout", "configuration_p2"):
+        assert np.all(phase[RUNNING_FROM:k] == "running") and np.all(cw[RUNNING_FROM:k] == ACTIVE)
     else:
-        assert np.all(phase[1:k] == "enabling")
+        assert np.all(np.isin(phase[:k], ["configuring", "enabling"]))
     # from the detection tick on: the safe state, every tick, latched
     assert np.all(phase[k:] == "safe")
     assert np.all(cw[k:] == SAFE) and np.all(sp[k:] == 0)
@@ -247,7 +258,7 @@ def test_bus_errors_below_error_passive_are_counted_not_latched():
     result = run_in_process(RIG, 1.1, faults=["bus-error@1.0"])
     assert result["faults"] == [] and result["counters"]["emcy_sent"] == 0
     assert result["counters"]["error_frames"] == 1 and result["counters"]["bus_errors"] == 1
-    assert np.all(result["phase"][4:] == "running")
+    assert np.all(result["phase"][RUNNING_FROM:] == "running")
 
 
 def test_valve_fault_state_and_emcy_of_the_valve():
@@ -276,7 +287,8 @@ def test_malformed_and_unknown_frames_are_counted_and_ignored():
     counters = result["counters"]
     assert counters["malformed"] == malformed and counters["unknown"] == unknown
     assert counters["emcy_sent"] == 0 and result["faults"] == []
-    assert np.all(result["phase"][4:] == "running") and np.all(result["control_word"][4:] == ACTIVE)
+    assert np.all(result["phase"][RUNNING_FROM:] == "running")
+    assert np.all(result["control_word"][RUNNING_FROM:] == ACTIVE)
     # seeded: the same frames again
     again = run_in_process(RIG, 1.2, faults=["garbage:64,7@1.0", "garbage:64,8@1.1"])
     assert again["rig"].garbage == garbage and np.array_equal(again["e"], result["e"])
@@ -302,9 +314,10 @@ RECOVERY = [
 
 @pytest.mark.parametrize("fault, kw, reset", RECOVERY, ids=[r[0] for r in RECOVERY])
 def test_after_reset_with_the_cause_gone_the_node_runs_again(fault, kw, reset):
-    """A reset starts over from NMT start (controller_node.hpp): the devices, OPERATIONAL already, do not
-    answer it, so the node waits for their next heartbeat (at most heartbeat_period_s), walks the valve
-    up again and runs. Then the loop pulls the cylinder to x1d within 0.1 s (u saturating at first)."""
+    """A reset starts over from the devices' configuration (controller_node.hpp), then NMT start: the
+    devices, OPERATIONAL already, do not answer it, so the node waits for their next heartbeat (at most
+    heartbeat_period_s), walks the valve up again and runs. Then the loop follows its reference, which
+    starts where the cylinder crept to."""
     fault = fault.split("-")[0]
     reset_s = reset if isinstance(reset, float) else reset[0]
     result = run_in_process(RIG, reset_s + 0.3, resets=[reset], **kw)
@@ -314,8 +327,9 @@ def test_after_reset_with_the_cause_gone_the_node_runs_again(fault, kw, reset):
     assert result["faults_trace"][r - 1] == sorted([fault] + ALSO.get(fault, []), key=FAULT_BITS.get)
     start = r + int(np.argmax(phase[r:] == "running"))
     walk = [0x0009, 0x0003, 0x0007] if fault == "valve_fault" else [0x0003, 0x0007]  # R edge first if faulted
-    assert start <= r + periods(max(MAP[d]["heartbeat_period_s"] for d in DEVICE_OF.values())) + len(walk) + 2
-    assert np.all(phase[r:start] == "enabling") and np.all(phase[start:] == "running")
+    heartbeat = periods(max(MAP[d]["heartbeat_period_s"] for d in DEVICE_OF.values()))
+    assert start <= r + RUNNING_FROM + heartbeat + 2  # configured again, then each OPERATIONAL heartbeat
+    assert np.all(np.isin(phase[r:start], ["configuring", "enabling"])) and np.all(phase[start:] == "running")
     assert [c for c in cw[r:start] if c >= 0] == walk and np.all(cw[start:] == ACTIVE)
     assert result["faults"] == [] and result["counters"]["resets"] == 1
     # the fault's EMCYs, then the error reset (0x0000, error register 0) in the tick after the reset
@@ -338,18 +352,20 @@ def test_a_device_that_boots_after_the_controller_is_started_and_the_loop_runs()
     rig, counters = result["rig"], result["counters"]
     boot = rig.heartbeats["pressure_p2"][0]
     assert boot == (0.05, 0x00)  # its boot-up message, at the SYNC it was switched on
-    assert result["faults"] == [] and counters["nmt_starts"] == 4 + 1  # one each at tick 0, then p2 again
+    assert result["faults"] == [] and counters["nmt_starts"] == 4  # each once it is configured, p2 after its boot
     phase = result["phase"]
     start = int(np.argmax(phase == "running"))
-    assert periods(0.05) < start <= periods(0.05) + 6  # heard it, started it, walked the valve up
+    assert periods(0.05) < start <= periods(0.05) + RUNNING_FROM + 2  # heard it, configured it, started it
     assert np.all(phase[start:] == "running") and rig.nmt["pressure_p2"] == "OPERATIONAL"
 
 
 def test_a_device_rebooting_while_enabling_is_started_again():
-    result = run_in_process(RIG, 0.3, faults=["reboot:valve@0.002"])
+    reboot_s = (RUNNING_FROM - 2) * H  # the valve's walk has begun
+    result = run_in_process(RIG, 0.3, faults=[f"reboot:valve@{reboot_s}"])
     rig = result["rig"]
+    assert result["phase"][RUNNING_FROM - 2] == "enabling" and "configuring" in result["phase"][RUNNING_FROM - 1:]
     assert [s for _, s in rig.heartbeats["valve"]].count(0x00) == 2  # booted twice
-    assert result["faults"] == [] and result["counters"]["nmt_starts"] == 5
+    assert result["faults"] == [] and result["counters"]["nmt_starts"] == 5  # configured and started again
     assert result["phase"][-1] == "running" and rig.valve_state == "ACTIVE"
 
 
@@ -367,7 +383,7 @@ def test_a_start_50_mm_off_moves_onto_the_trajectory_without_saturating():
     result = run_in_process(RIG, 2.6, start_position_m=0.05)
     offset, duration = result["node"].approach
     start = int(np.argmax(result["phase"] == "running"))
-    assert offset == pytest.approx(0.05, abs=1e-4)  # from where the sensor saw the piston
+    assert offset == pytest.approx(0.05, abs=1e-3)  # from where the sensor saw the piston (it crept meanwhile)
     assert duration == pytest.approx(35 / 16 * offset / MAP["approach"]["speed_m_s"])
     assert result["faults"] == [] and np.all(result["phase"][start:] == "running")
     full = MAP["valve"]["full_scale_command"]

@@ -44,25 +44,58 @@ def control_word(frame):
     return struct.unpack("<Hh", frame.data)
 
 
+def sdo_answers(frames, od):
+    """What factory-fresh devices answer to the node's SDO requests (expedited, as the node's values are):
+    reads from `od` ({(node, index, sub): value}, their identity from rig.toml to start with), writes into it."""
+    out = []
+    for f in frames:
+        node = f.id - 0x600
+        if node not in NODES.values() or len(f.data) != 8:
+            continue
+        index, sub = f.data[1] | f.data[2] << 8, f.data[3]
+        if f.data[0] & 0xE0 == 0x40:
+            value = od.get((node, index, sub), 0)
+            out.append(core.CanFrame(0x580 + node, bytes([0x43]) + f.data[1:4] + struct.pack("<I", value)))
+        elif f.data[0] & 0xE0 == 0x20:
+            n = 4 - ((f.data[0] >> 2) & 3)
+            od[(node, index, sub)] = int.from_bytes(f.data[4:4 + n], "little")
+            out.append(core.CanFrame(0x580 + node, bytes([0x60]) + f.data[1:4] + bytes(4)))
+    return out
+
+
+def identities():
+    od = {}
+    for device, node in NODES.items():
+        p = MAP[device]
+        od[(node, 0x1000, 0)], od[(node, 0x1018, 1)], od[(node, 0x1018, 2)] = (
+            p["device_type"], p["vendor_id"], p["product_code"])
+    return od
+
+
 class Loop:
-    """The node and a scripted peer: each step feeds `frames`, then ticks."""
+    """The node and a scripted peer: each step feeds `frames` (and the devices' answers to the SDO requests
+    of the step before, as factory-fresh devices that the node configures), then ticks."""
 
     def __init__(self):
         self.node = core.ControllerNode(RIG)
         self.k = 0
+        self.od = identities()
+        self.answers = []
         self.node.start(0.0)
 
     def step(self, frames=()):
         t = self.k * PERIOD
-        for f in frames:
+        for f in self.answers + list(frames):
             self.node.receive(f, t)
         self.k += 1
-        return self.node.tick(t)
+        out = self.node.tick(t)
+        self.answers = sdo_answers(out, self.od)
+        return out
 
     def enable(self, with_sensors=True):
-        """Walk the valve up as a compliant CiA 408 device would."""
+        """Configure the devices, then walk the valve up as a compliant CiA 408 device would."""
         status = 0x8  # INIT
-        for _ in range(20):
+        for _ in range(200):
             out = self.step(heartbeats() + [valve_status(status)] + (sensors() if with_sensors else []))
             if self.node.phase == "running":
                 return out
@@ -123,10 +156,15 @@ def test_a_faulted_valve_is_reset_with_a_rising_edge_and_the_node_runs_again():
     loop.step(heartbeats() + [valve_status(FAULT_HOLD)] + sensors())
     assert "valve_fault" in loop.node.faults
     loop.node.reset_faults(loop.k * PERIOD)
-    out = loop.step(heartbeats() + [valve_status(FAULT_HOLD)] + sensors())  # NMT start again
-    assert any(f.id == 0x000 for f in out)
-    words = []
-    status = FAULT_HOLD
+    starts, words = 0, []
+    for _ in range(100):  # configured again, then NMT start again
+        out = loop.step(heartbeats() + [valve_status(FAULT_HOLD)] + sensors())
+        starts += sum(f.id == 0x000 for f in out)
+        words += [control_word(f)[0] for f in valve_rpdos(out)]
+        if loop.node.phase == "enabling":
+            break
+    assert starts == 4
+    status = DISABLED if words and words[-1] & 0x8 else FAULT_HOLD
     for _ in range(10):
         out = loop.step(heartbeats() + [valve_status(status)] + sensors())
         cw = [control_word(f)[0] for f in valve_rpdos(out)]
@@ -163,18 +201,31 @@ def test_spool_setpoint_is_clamped_to_100_percent(u, counts):
 CONTROLLER = MAP["bus"]["controller_node_id"]
 
 
-def test_the_first_tick_sends_boot_up_and_nmt_start_to_each_device_then_heartbeats_say_operational():
-    node = core.ControllerNode(RIG)
-    out = node.tick(0.0)
+def test_boot_up_then_configuration_by_sdo_then_nmt_start_per_device_then_heartbeats_say_operational():
+    loop = Loop()
+    out = loop.step()
     assert (out[0].id, out[0].data) == (0x700 + CONTROLLER, b"\x00")  # boot-up, first
-    starts = [f.data for f in out if f.id == 0x000]
-    assert starts == [bytes([0x01, n]) for n in NODES.values()]  # NMT start, per device, by node id
-    assert [f.id for f in out].index(0x080) > [f.id for f in out].index(0x000)  # before SYNC: answered at once
-    assert node.nmt_state == 0x05
+    assert {f.id - 0x600 for f in out if 0x600 < f.id < 0x680} == set(NODES.values())  # configuring each
+    assert not any(f.id == 0x000 for f in out) and loop.node.nmt_state == 0x7F  # pre-operational meanwhile
+    starts = []
+    for _ in range(100):
+        out = loop.step(heartbeats())
+        ids = [f.id for f in out]
+        starts += [f.data for f in out if f.id == 0x000]
+        if 0x000 in ids:
+            assert ids.index(0x080) > ids.index(0x000)  # before SYNC: the device answers it at once
+        if len(starts) == 4:
+            break
+    assert sorted(starts) == sorted(bytes([0x01, n]) for n in NODES.values())  # NMT start, by node id
+    assert loop.node.nmt_state == 0x05
+    # each device was written what rig.toml says, e.g. the valve's consumer heartbeat watching the node
+    valve = NODES["valve"]
+    assert loop.od[(valve, 0x1016, 1)] == CONTROLLER << 16 | round(MAP["valve"]["consumer_heartbeat_time_s"] * 1000)
+    assert loop.od[(NODES["pressure_p1"], 0x1800, 1)] == MAP["pressure_p1"]["tpdo_cob_id"]
     beats = []
-    for k in range(1, periods_of(MAP["bus"]["heartbeat_period_s"]) + 2):
-        beats += [f.data for f in node.tick(k * PERIOD) if f.id == 0x700 + CONTROLLER]
-    assert beats == [b"\x05"]  # one heartbeat period later, with the node's state
+    for _ in range(periods_of(MAP["bus"]["heartbeat_period_s"]) + 1):
+        beats += [f.data for f in loop.step(heartbeats()) if f.id == 0x700 + CONTROLLER]
+    assert beats == [b"\x05"]  # a heartbeat period on, with the node's state
 
 
 def periods_of(seconds):

@@ -2,8 +2,9 @@
 //
 //   callgrind_node N
 //
-// Loads rig.toml, enables the node with the frames a compliant rig sends,
-// then runs N running ticks, each with the TPDOs of the previous SYNC
+// Loads rig.toml, configures the node's devices (testing::CanopenDevices
+// answering its SDO and NMT), enables it with the frames a compliant rig
+// sends, then runs N running ticks, each with the TPDOs of the previous SYNC
 // (valve ACTIVE at the last setpoint, the piston 10 µm from the reference,
 // two pressures) and, every 50th, the devices' heartbeats: receive() of
 // each, then tick(). Setup does not depend on N, so
@@ -20,14 +21,11 @@
 #include "ehservo/can/cia408_valve.hpp"
 #include "ehservo/can/controller_node.hpp"
 #include "ehservo/config/rig_file.hpp"
+#include "ehservo_testing/canopen_devices.hpp"
 
 namespace {
 
 using namespace ehservo;
-
-CanFrame heartbeat(const DeviceParams& d) {
-  return canopen::heartbeat(static_cast<std::uint8_t>(d.node_id), canopen::NmtState::kOperational);
-}
 
 CanFrame tpdo(const DeviceParams& d) {
   CanFrame f;
@@ -50,21 +48,28 @@ int main(int argc, char** argv) {
   const CanMap& m = r.config->can;
   ControllerNode<AnyController> node = make_controller_node(*r.config);
   const double h = m.bus.sync_period_s;
-  const DeviceParams* devices[] = {&m.valve.device, &m.position_sensor.device, &m.pressure_p1.device,
-                                   &m.pressure_p2.device};
   CanFrame valve = tpdo(m.valve.device), position = tpdo(m.position_sensor.device);
   CanFrame p1 = tpdo(m.pressure_p1.device), p2 = tpdo(m.pressure_p2.device);
   canopen::put_real32(p1, 0, 2.78e6f);
   canopen::put_real32(p2, 0, 5.22e6f);
-  const cia408::ValveState walk[] = {cia408::ValveState::kInit, cia408::ValveState::kDisabled,
-                                     cia408::ValveState::kHold, cia408::ValveState::kActive};
+  testing::CanopenDevices peers(m);
   NodeFrames out;
   long k = 0;
   node.start(0.0);
   node.tick(0.0, out);
+  // Configured and started: the devices answer each tick's SDO and NMT frames.
+  while (node.phase() == NodePhase::kConfiguring && ++k < 1000) {
+    const double t = static_cast<double>(k) * h;
+    for (const CanFrame& f : peers.answer(out)) node.receive(f, t);
+    out.clear();
+    node.tick(t, out);
+  }
+  // Enabled: the valve walked up as the node commands, each tick with every TPDO.
+  const cia408::ValveState walk[] = {cia408::ValveState::kInit, cia408::ValveState::kDisabled,
+                                     cia408::ValveState::kHold, cia408::ValveState::kActive};
   for (const cia408::ValveState s : walk) {
     const double t = static_cast<double>(++k) * h;
-    for (const DeviceParams* d : devices) node.receive(heartbeat(*d), t);
+    for (const CanFrame& f : peers.answer(out)) node.receive(f, t);
     canopen::put_u16(valve, 0, cia408::status_word(s));
     for (const CanFrame* f : {&valve, &position, &p1, &p2}) node.receive(*f, t);
     out.clear();
@@ -73,7 +78,7 @@ int main(int argc, char** argv) {
   for (long i = 0; i < n; ++i) {
     const double t = static_cast<double>(++k) * h;
     if (k % 50 == 0)
-      for (const DeviceParams* d : devices) node.receive(heartbeat(*d), t);
+      for (const auto& d : peers.devices) node.receive(canopen::heartbeat(d.id, d.state), t);
     // The piston where the node's reference was, 10 µm off: a loop that tracks.
     const double x = node.sample().reference.x + 1e-5;
     canopen::put_u32(position, 0, static_cast<std::uint32_t>(static_cast<std::int32_t>(x / m.position_sensor.position.scale)));
@@ -82,6 +87,6 @@ int main(int argc, char** argv) {
     out.clear();
     node.tick(t, out);
   }
-  std::printf("phase %d, faults %llu\n", static_cast<int>(node.phase()), static_cast<unsigned long long>(node.faults()));
+  std::printf("phase %s, faults %llu\n", name(node.phase()), static_cast<unsigned long long>(node.faults()));
   return node.phase() == NodePhase::kRunning && node.faults() == 0 ? 0 : 1;
 }

@@ -5,7 +5,10 @@
 // flags bit 0: tick after this frame; bit 1: remote; bit 2: error frame;
 // bit 3: extended id; bit 4: reset_faults() before the frame; bit 5: the
 // tick's first frame fails to send (write_failed); bit 6: the transport read
-// fails instead of delivering the frame (read_failed). ids are masked to 11
+// fails instead of delivering the frame (read_failed); bit 7: before the
+// frame, the devices answer the SDO requests and NMT commands of the node's
+// last tick and send their heartbeats (testing::CanopenDevices), so inputs
+// reach the running phase past the start-up configuration. ids are masked to 11
 // (or 29) bits, the dlc to 0..15 as a raw DLC field can carry; dt advances
 // time by dt/16 periods, so gaps of many periods (stalls) come up.
 //
@@ -26,6 +29,7 @@
 
 #include "ehservo/can/controller_node.hpp"
 #include "ehservo/config/rig_file.hpp"
+#include "ehservo_testing/canopen_devices.hpp"
 
 namespace {
 
@@ -94,7 +98,7 @@ void require_only_the_safe_state(const CanMap& m, const NodeFrames& out) {
       continue;
     }
     require(o.id == canopen::kSyncCobId || o.id == canopen::heartbeat_cob_id(own) || o.id == canopen::emcy_cob_id(own),
-            "with a fault latched only the safe RPDO, SYNC, the heartbeat and EMCYs go out");
+            "with a fault latched only the safe RPDO, SYNC, the heartbeat and EMCYs go out"); 
   }
   require(rpdos == 1, "every tick with a fault latched sends exactly one safe valve RPDO");
 }
@@ -119,9 +123,16 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   double last_tick = std::nan("");
   node.start(t);
   NodeFrames out;
+  testing::CanopenDevices devices(m);
   for (std::size_t at = 0; at + 13 <= size; at += 13) {
     const std::uint8_t* r = data + at;
     if (r[0] & 16) node.reset_faults(t);
+    if (r[0] & 128)
+      for (const CanFrame& a : devices.answer(out)) {
+        const NodeFaultMask must = must_latch(m, a, node.phase(), t, last_tick);
+        node.receive(a, t);
+        require((node.faults() & must) == must, "a frame that must latch a fault did");
+      }
     CanFrame f;
     f.remote = r[0] & 2;
     f.error = r[0] & 4;

@@ -68,7 +68,7 @@ ehservo_add_test(ehservo_unit_tests
 
 ehservo_add_test(ehservo_config_tests
   SOURCES test_config.cpp test_controller_node.cpp
-  LIBS ehservo::config)
+  LIBS ehservo::config ehservo_testing)
 
 # EIGEN_RUNTIME_NO_MALLOC for the whole executable, so every Eigen
 # allocation in it goes through the runtime check; test_controllers.cpp

@@ -1,8 +1,8 @@
-// can/controller_node.hpp with a concrete controller type (the application
-// and the bindings use AnyController): the node is a template over any type
-// with reset/update/diagnostics, and drives it exactly as the controller
-// would be driven alone. The network is rig.toml's, as config/rig_file.hpp
-// loads it.
+// can/controller_node.hpp with concrete controller types (the application
+// and the bindings use AnyController), against peers written here from CiA
+// 301 and CiA 408 (ehservo_testing/canopen_devices.hpp): each device answers
+// SDO from an object dictionary that starts factory-fresh, starts on NMT, and
+// the valve's status follows its control word. The network is rig.toml's, as config/rig_file.hpp loads it.
 #include "ehservo/can/controller_node.hpp"
 
 #include <doctest/doctest.h>
@@ -10,11 +10,15 @@
 #include <cmath>
 #include <limits>
 #include <string>
+#include <utility>
+#include <vector>
 
 #include "ehservo/can/canopen.hpp"
 #include "ehservo/can/cia408_valve.hpp"
+#include "ehservo/can/sdo_client.hpp"
 #include "ehservo/config/rig_file.hpp"
 #include "ehservo/control/pid.hpp"
+#include "ehservo_testing/canopen_devices.hpp"
 
 using namespace ehservo;
 
@@ -26,29 +30,67 @@ RigConfig load_rig() {
   return std::move(*r.config);
 }
 
-// What the rig's devices send: heartbeats, the valve's status, the sensors' TPDOs.
-struct Devices {
+// The four devices of the rig as CANopen peers (CanopenDevices: SDO and NMT),
+// with the valve's CiA 408 state, its status and the sensors' TPDOs at each
+// SYNC from the plant's values held here.
+struct Peers {
   const CanMap& map;
+  double x = 0, v = 0, p1 = 2.4e6, p2 = 4.5e6;
+  testing::CanopenDevices sdo;
+  cia408::ValveState valve = cia408::ValveState::kInit;
+  bool abort_1017 = false;  // the position sensor refuses 0x1017
 
-  CanFrame heartbeat(const DeviceParams& d) const {
-    return canopen::heartbeat(static_cast<std::uint8_t>(d.node_id), canopen::NmtState::kOperational);
+  explicit Peers(const CanMap& m) : map(m), sdo(m) {}
+
+  // What the devices answer to the node's frames of one tick, then send at the SYNC among them.
+  std::vector<CanFrame> answer(const NodeFrames& out) {
+    std::vector<CanFrame> in;
+    bool sync = false;
+    const std::uint8_t position_id = sdo.devices[kDevicePosition].id;
+    for (const CanFrame& f : out) {
+      if (f.id == canopen::kSyncCobId) sync = true;
+      if (f.id == static_cast<std::uint32_t>(map.valve.rpdo_cob_id)) {
+        const std::uint16_t cw = canopen::get_u16(f, 0) & 0x7;
+        valve = cw == 0x7 ? cia408::ValveState::kActive
+                : cw == 0x3 ? cia408::ValveState::kHold
+                : cw == 0x1 ? cia408::ValveState::kDisabled
+                            : valve;
+      }
+      if (abort_1017 && f.id == canopen::sdo_request_cob_id(position_id) && canopen::get_u16(f, 1) == 0x1017 &&
+          (f.data[0] & 0xE0) == 0x20) {
+        in.push_back(testing::CanopenDevices::sdo_abort(position_id, f, 0x06090030));
+        continue;
+      }
+      sdo.take(f, in);
+    }
+    for (const auto& d : sdo.devices) in.push_back(canopen::heartbeat(d.id, d.state));
+    if (sync) {
+      if (sdo.devices[kDeviceValve].operational()) in.push_back(status());
+      if (sdo.devices[kDevicePosition].operational()) in.push_back(position());
+      if (sdo.devices[kDeviceP1].operational()) in.push_back(pressure(map.pressure_p1, p1));
+      if (sdo.devices[kDeviceP2].operational()) in.push_back(pressure(map.pressure_p2, p2));
+    }
+    return in;
   }
-  CanFrame valve(cia408::ValveState s) const {
+
+  CanFrame status() const {
     CanFrame f;
     f.id = static_cast<std::uint32_t>(map.valve.device.tpdo_cob_id);
     f.dlc = 4;
-    canopen::put_u16(f, 0, cia408::status_word(s));
+    canopen::put_u16(f, 0, cia408::status_word(valve));
     return f;
   }
   static void put(CanFrame& f, const PdoSignal& s, double value) {
     const double raw = (value - s.offset) / s.scale;
     switch (s.encoding) {
       case SignalEncoding::kInt16: canopen::put_i16(f, s.byte_offset, static_cast<std::int16_t>(raw)); break;
-      case SignalEncoding::kInt32: canopen::put_u32(f, s.byte_offset, static_cast<std::uint32_t>(static_cast<std::int32_t>(raw))); break;
+      case SignalEncoding::kInt32:
+        canopen::put_u32(f, s.byte_offset, static_cast<std::uint32_t>(static_cast<std::int32_t>(raw)));
+        break;
       case SignalEncoding::kReal32: canopen::put_real32(f, s.byte_offset, static_cast<float>(raw)); break;
     }
   }
-  CanFrame position(double x, double v) const {
+  CanFrame position() const {
     CanFrame f;
     f.id = static_cast<std::uint32_t>(map.position_sensor.device.tpdo_cob_id);
     f.dlc = static_cast<std::uint8_t>(map.position_sensor.device.tpdo_dlc);
@@ -71,32 +113,26 @@ const CanFrame* find(const NodeFrames& out, std::uint32_t id) {
   return nullptr;
 }
 
-}  // namespace
+int sdo_requests(const NodeFrames& out) {
+  int n = 0;
+  for (const CanFrame& f : out) n += f.id > 0x600 && f.id < 0x680;
+  return n;
+}
 
-// The rig's side of enabling: OPERATIONAL heartbeats and the valve's status
-// following the control words, with the sensors' TPDOs, one tick per state.
+// Ticks the node against the peers until it runs (or `max_ticks`): each tick
+// receives what the peers answered to the last one. Returns the next tick.
 template <class Node>
-int enable(Node& node, const CanMap& map, double x, double v, double p1, double p2, NodeFrames& out) {
-  const Devices dev{map};
-  const double h = map.bus.sync_period_s;
+int step_until_running(Node& node, Peers& peers, NodeFrames& out, int max_ticks = 400) {
+  const double h = peers.map.bus.sync_period_s;
+  std::vector<CanFrame> in;
+  int k = 0;
   node.start(0.0);
-  out.clear();
-  node.tick(0.0, out);
-  const cia408::ValveState walk[] = {cia408::ValveState::kInit, cia408::ValveState::kDisabled,
-                                     cia408::ValveState::kHold, cia408::ValveState::kActive};
-  int k = 1;
-  for (const cia408::ValveState s : walk) {
+  for (; k < max_ticks && node.phase() != NodePhase::kRunning && node.phase() != NodePhase::kSafe; ++k) {
     const double t = k * h;
-    for (const DeviceParams* d : {&map.valve.device, &map.position_sensor.device, &map.pressure_p1.device,
-                                  &map.pressure_p2.device})
-      node.receive(dev.heartbeat(*d), t);
-    node.receive(dev.valve(s), t);
-    node.receive(dev.position(x, v), t);
-    node.receive(dev.pressure(map.pressure_p1, p1), t);
-    node.receive(dev.pressure(map.pressure_p2, p2), t);
+    for (const CanFrame& f : in) node.receive(f, t);
     out.clear();
     node.tick(t, out);
-    ++k;
+    in = peers.answer(out);
   }
   return k;
 }
@@ -113,7 +149,79 @@ struct NanOnUpdate {
   const ControllerDiagnostics& diagnostics() const noexcept { return diag; }
 };
 
-TEST_CASE("ControllerNode<Pid>: enables the valve, then sends what the PID computes from the TPDOs") {
+}  // namespace
+
+TEST_CASE("ControllerNode: configures every device by SDO from the rig file, reading each write back") {
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  ControllerNode<Pid> node(rig.can, rig.scenario.trajectory, Pid(PidGains{}, rig.can.bus.sync_period_s));
+  NodeFrames out;
+  step_until_running(node, peers, out);
+  REQUIRE(node.phase() == NodePhase::kRunning);
+  CHECK(node.faults() == 0);
+  // what the factory-fresh devices hold now: what the rig file says
+  CHECK(peers.sdo.value(kDeviceValve, 0x1017, 0) == 50);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1016, 1) == (1u << 16 | 150));
+  CHECK(peers.sdo.value(kDeviceValve, 0x1800, 1) == 0x190);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1A00, 0) == 2);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1A00, 1) == 0x60410010);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1A00, 2) == 0x63010110);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1400, 1) == 0x210);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1600, 1) == 0x60400010);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1600, 2) == 0x63000110);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1800, 2) == 1);
+  CHECK(peers.sdo.value(kDeviceValve, 0x6042, 0) == 1);
+  CHECK(peers.sdo.value(kDeviceValve, 0x6043, 0) == 2);
+  CHECK(peers.sdo.value(kDevicePosition, 0x1A00, 1) == 0x20000020);
+  CHECK(peers.sdo.value(kDevicePosition, 0x1A00, 2) == 0x20010020);
+  CHECK(peers.sdo.value(kDeviceP1, 0x1A00, 1) == 0x61300120);
+  const std::uint64_t transfers = node.counters().sdo_transfers;
+  int writes = 0;
+  for (int d = 0; d < kNodeDeviceCount; ++d) {
+    const DeviceConfigurationPlan plan = configuration_plan(rig.can, d);
+    for (int i = 0; i < plan.count; ++i) writes += plan.steps[i].write ? 2 : 1;
+  }
+  CHECK(transfers == static_cast<std::uint64_t>(writes));  // every write read back
+  CHECK(node.counters().nmt_starts == 4);
+}
+
+TEST_CASE("ControllerNode: an identity that does not match refuses to enable, naming device, object and value") {
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.sdo.devices[kDeviceValve].od[{0x1018, 1}] = {0x0000ABCD, 4};
+  ControllerNode<Pid> node(rig.can, rig.scenario.trajectory, Pid(PidGains{}, rig.can.bus.sync_period_s));
+  NodeFrames out;
+  step_until_running(node, peers, out);
+  CHECK(node.phase() == NodePhase::kSafe);
+  CHECK(node.faults() == fault_bit(kFaultConfiguration + kDeviceValve));
+  const ConfigFailure& f = node.configuration_failure(kDeviceValve);
+  CHECK(f.kind == ConfigFailure::kMismatch);
+  CHECK(f.step.index == 0x1018);
+  CHECK(f.step.sub == 1);
+  CHECK(f.read == 0x0000ABCD);
+  CHECK(f.step.value == rig.can.valve.device.vendor_id);
+  CHECK(std::string(f.step.what) == "identity: vendor id");
+  CHECK(node.counters().nmt_starts < 4);  // the valve was never started
+  CHECK(sdo_requests(out) == 0);  // the refusing tick sends no other device's request either
+}
+
+TEST_CASE("ControllerNode: an SDO abort refuses to enable, with the abort code") {
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.abort_1017 = true;
+  ControllerNode<Pid> node(rig.can, rig.scenario.trajectory, Pid(PidGains{}, rig.can.bus.sync_period_s));
+  NodeFrames out;
+  step_until_running(node, peers, out);
+  CHECK(node.faults() == fault_bit(kFaultConfiguration + kDevicePosition));
+  const ConfigFailure& f = node.configuration_failure(kDevicePosition);
+  CHECK(f.kind == ConfigFailure::kAbort);
+  CHECK(f.step.index == 0x1017);
+  CHECK(f.abort_code == 0x06090030);
+  CHECK(std::string(canopen::sdo_abort_name(f.abort_code)) == "invalid value for parameter");
+  CHECK(sdo_requests(out) == 0);  // the refusing tick sends no other device's request either
+}
+
+TEST_CASE("ControllerNode<Pid>: runs, sending what the PID computes from the TPDOs") {
   const RigConfig rig = load_rig();
   const CanMap& map = rig.can;
   const double h = map.bus.sync_period_s;
@@ -121,11 +229,11 @@ TEST_CASE("ControllerNode<Pid>: enables the valve, then sends what the PID compu
   gains.kp_per_m = 400.0;
   Pid alone(gains, h);
   ControllerNode<Pid> node(map, rig.scenario.trajectory, Pid(gains, h));
-  const std::uint32_t rpdo = static_cast<std::uint32_t>(map.valve.rpdo_cob_id);
-
+  Peers peers(map);
+  peers.x = 0.003;
+  peers.v = 0.01;
   NodeFrames out;
-  const double x = 0.003, v = 0.01, p1 = 2.4e6, p2 = 4.5e6;
-  enable(node, map, x, v, p1, p2, out);
+  step_until_running(node, peers, out);
   REQUIRE(node.phase() == NodePhase::kRunning);
   CHECK(node.faults() == 0);
   // The first running tick's command is the PID's on the same inputs, at the trajectory's t = 0, with
@@ -134,13 +242,13 @@ TEST_CASE("ControllerNode<Pid>: enables the valve, then sends what the PID compu
   CHECK(s.t_run == 0.0);
   alone.reset();
   const Measurement y = s.measurement;
-  CHECK(y.position_m == doctest::Approx(x).epsilon(1e-6));
+  CHECK(y.position_m == doctest::Approx(peers.x).epsilon(1e-6));
   CHECK(evaluate(rig.scenario.trajectory, 0.0).x == 0.0);
   CHECK(s.reference.x == y.position_m);
   CHECK(node.approach().offset_m() == y.position_m);
   const double u = alone.update(0.0, s.reference, y);
   CHECK(s.u == u);
-  const CanFrame* f = find(out, rpdo);
+  const CanFrame* f = find(out, static_cast<std::uint32_t>(map.valve.rpdo_cob_id));
   REQUIRE(f != nullptr);
   CHECK(canopen::get_u16(*f, 0) == cia408::kCommandActive);
   CHECK(canopen::get_i16(*f, 2) == cia408::spool_counts(u, map.valve.full_scale_command));
@@ -152,22 +260,18 @@ TEST_CASE("ControllerNode: a command that is not finite latches in its tick, whi
   const RigConfig rig = load_rig();
   const CanMap& map = rig.can;
   ControllerNode<NanOnUpdate> node(map, rig.scenario.trajectory, NanOnUpdate{3, 0, {}});
+  Peers peers(map);
   NodeFrames out;
-  const int k = enable(node, map, 0.0, 0.0, 2.4e6, 4.5e6, out);  // the first running tick: update 1
+  int k = step_until_running(node, peers, out);  // the first running tick: update 1
   REQUIRE(node.phase() == NodePhase::kRunning);
-  const Devices dev{map};
+  std::vector<CanFrame> in = peers.answer(out);
   const std::uint32_t rpdo = static_cast<std::uint32_t>(map.valve.rpdo_cob_id);
-  for (int i = 0; i < 2; ++i) {  // updates 2 (0.5) and 3 (NaN)
-    const double t = (k + i) * map.bus.sync_period_s;
-    for (const DeviceParams* d : {&map.valve.device, &map.position_sensor.device, &map.pressure_p1.device,
-                                  &map.pressure_p2.device})
-      node.receive(dev.heartbeat(*d), t);
-    node.receive(dev.valve(cia408::ValveState::kActive), t);
-    node.receive(dev.position(0.0, 0.0), t);
-    node.receive(dev.pressure(map.pressure_p1, 2.4e6), t);
-    node.receive(dev.pressure(map.pressure_p2, 4.5e6), t);
+  for (int i = 0; i < 2; ++i, ++k) {  // updates 2 (0.5) and 3 (NaN)
+    const double t = k * map.bus.sync_period_s;
+    for (const CanFrame& f : in) node.receive(f, t);
     out.clear();
     node.tick(t, out);
+    in = peers.answer(out);
     const CanFrame* f = find(out, rpdo);
     REQUIRE(f != nullptr);
     if (i == 0) {

@@ -28,19 +28,13 @@ EDS_FILES = {
     "pressure_p2": "pressure_sensor.eds",
 }
 
-# Where each device keeps its process values (the EDS files document the same).
+# Where the valve keeps its process values (CiA 408); the sensors' objects are rig.toml's object_index.
 VALVE_CONTROL_WORD = (0x6040, 0)
 VALVE_STATUS_WORD = (0x6041, 0)
 VALVE_DEVICE_MODE = (0x6042, 0)  # 1: setpoint via bus
 VALVE_CONTROL_MODE = (0x6043, 0)  # 2: spool position, closed loop
 VALVE_SETPOINT = (0x6300, 1)
 VALVE_ACTUAL = (0x6301, 1)
-SIGNAL_OBJECTS = {
-    ("position_sensor", "position"): (0x2000, 0),
-    ("position_sensor", "velocity"): (0x2001, 0),
-    ("pressure_p1", "pressure"): (0x6130, 1),
-    ("pressure_p2", "pressure"): (0x6130, 1),
-}
 SIGNALS = {
     "valve": ("spool",),
     "position_sensor": ("position", "velocity"),
@@ -57,6 +51,12 @@ ENCODINGS = {  # rig.toml encoding → (bits, CANopen data type)
     "int32": (32, datatypes.INTEGER32),
     "real32": (32, datatypes.REAL32),
 }
+
+
+def signal_object(can_map: dict, device: str, signal_name: str) -> tuple[int, int]:
+    """The (index, subindex) of the sensor object rig.toml says `signal_name` of `device` is."""
+    p = can_map[device][signal_name]
+    return p["object_index"], p["object_subindex"]
 
 
 def check_device(device: str) -> None:

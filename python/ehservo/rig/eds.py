@@ -1,5 +1,13 @@
-"""The check of each device's EDS file against rig.toml: PDO COB-IDs, transmission
-types, mappings, data types and heartbeat times, every disagreement at once."""
+"""The check of each device's EDS file against rig.toml, every disagreement at once.
+
+The EDS describes the device as it leaves the factory; ehservo-rt configures it at
+start-up by SDO from rig.toml (can/device_configuration.hpp). So the check is that
+the device can be configured as rig.toml says: it is the device rig.toml names
+(device type, vendor id, product code), it has the PDO records rig.toml's layout
+needs with room for its entries, every object rig.toml maps exists, can be mapped
+and has the data type of the coding rig.toml gives it, and the objects the master
+writes (heartbeat times, the valve's modes) exist and are writable.
+"""
 
 from __future__ import annotations
 
@@ -7,142 +15,102 @@ from pathlib import Path
 from typing import Iterable, Optional
 
 import canopen
-from canopen.objectdictionary import datatypes
+from canopen.objectdictionary import ODVariable, datatypes
 
 from ehservo.rig.devices import (
     DEVICES,
     EDS_FILES,
     ENCODINGS,
-    SIGNAL_OBJECTS,
     SIGNALS,
     VALVE_ACTUAL,
     VALVE_CONTROL_WORD,
     VALVE_SETPOINT,
     VALVE_STATUS_WORD,
-    od_entry,
     od_value,
 )
 from ehservo.rig.errors import RigConfigError
 
 _TYPE_NAMES = {
+    datatypes.INTEGER8: "INTEGER8",
     datatypes.INTEGER16: "INTEGER16",
     datatypes.INTEGER32: "INTEGER32",
+    datatypes.UNSIGNED8: "UNSIGNED8",
     datatypes.UNSIGNED16: "UNSIGNED16",
     datatypes.UNSIGNED32: "UNSIGNED32",
     datatypes.REAL32: "REAL32",
-    datatypes.INTEGER8: "INTEGER8",
-    datatypes.UNSIGNED8: "UNSIGNED8",
 }
 
 
-def _pdo_mapping(od, map_index: int) -> tuple[list[tuple[int, int, int, int, int]], int]:
-    """[(mapping subindex, index, subindex, bit offset, bits)] of a PDO mapping record, and its length in bits."""
-    record = od[map_index]
-    entries, bit = [], 0
-    for sub in range(1, od_value(record[0]) + 1):
-        value = od_value(record[sub])
-        index, subindex, bits = value >> 16, (value >> 8) & 0xFF, value & 0xFF
-        entries.append((sub, index, subindex, bit, bits))
-        bit += bits
-    return entries, bit
+def _entry(od, index: int, sub: int) -> Optional[ODVariable]:
+    if index not in od:
+        return None
+    obj = od[index]
+    if isinstance(obj, ODVariable):
+        return obj if sub == 0 else None
+    return obj[sub] if sub in obj else None
 
 
-def _bytes(offset: int, bits: int) -> str:
-    return f"bytes {offset}-{offset + bits // 8 - 1}"
-
-
-def _expected_layout(device: str, params: dict) -> dict:
-    """What rig.toml (and the controller's fixed valve layout) says each PDO of `device` carries."""
+def _layout(device: str, params: dict) -> list[tuple[str, str, tuple[int, int], int]]:
+    """(what, where in rig.toml, (index, subindex), data type) of what each PDO of `device` maps."""
     if device == "valve":
-        fixed = "[valve] (the controller's fixed valve PDO layout, can_map.hpp ValveParams)"
-        return {
-            "tpdo": [("status word", fixed, VALVE_STATUS_WORD, 0, 16, datatypes.UNSIGNED16),
-                     ("actual spool", fixed, VALVE_ACTUAL, 2, 16, datatypes.INTEGER16)],
-            "tpdo_dlc": params["tpdo_dlc"],
-            "rpdo": [("control word", fixed, VALVE_CONTROL_WORD, 0, 16, datatypes.UNSIGNED16),
-                     ("spool setpoint", fixed, VALVE_SETPOINT, 2, 16, datatypes.INTEGER16)],
-            "rpdo_dlc": 4,
-        }
+        fixed = "[valve] (the controller's fixed valve PDO layout, CiA 408)"
+        return [("status word", fixed, VALVE_STATUS_WORD, datatypes.UNSIGNED16),
+                ("actual spool", fixed, VALVE_ACTUAL, datatypes.INTEGER16),
+                ("control word", fixed, VALVE_CONTROL_WORD, datatypes.UNSIGNED16),
+                ("spool setpoint", fixed, VALVE_SETPOINT, datatypes.INTEGER16)]
     layout = []
     for name in SIGNALS[device]:
-        signal_params = params[name]
-        bits, data_type = ENCODINGS[signal_params["encoding"]]
-        where = (f"[{device}.{name}] encoding = \"{signal_params['encoding']}\", "
-                 f"byte_offset = {signal_params['byte_offset']}")
-        layout.append((name, where, SIGNAL_OBJECTS[(device, name)], signal_params["byte_offset"], bits, data_type))
-    return {"tpdo": layout, "tpdo_dlc": params["tpdo_dlc"]}
-
-
-def _check_pdo(od, eds: str, rig: str, device: str, kind: str, expected: list, dlc: int, cob_id: int,
-               node_id: int) -> list[str]:
-    com_index, map_index = (0x1800, 0x1A00) if kind == "TPDO1" else (0x1400, 0x1600)
-    problems = []
-    if com_index not in od or map_index not in od:
-        return [f"{eds}: no {kind} ([{com_index:04X}] and [{map_index:04X}]), "
-                f"which {rig} [{device}] needs"]
-    eds_cob_id = od_value(od[com_index][1])
-    if eds_cob_id & (1 << 31):
-        problems.append(f"{eds}: [{com_index:04X}sub1] marks {kind} invalid (bit 31 set), "
-                        f"but {rig} [{device}] uses it")
-    rig_key = "tpdo_cob_id" if kind == "TPDO1" else "rpdo_cob_id"
-    if eds_cob_id & 0x7FF != cob_id:
-        problems.append(f"{eds}: [{com_index:04X}sub1] {kind} COB-ID is 0x{eds_cob_id & 0x7FF:03X} for node "
-                        f"{node_id}, but {rig} [{device}] {rig_key} = 0x{cob_id:03X}")
-    transmission = od_value(od[com_index][2])
-    if transmission != 1:
-        problems.append(f"{eds}: [{com_index:04X}sub2] {kind} transmission type is {transmission}, but the rig "
-                        f"and {rig} [{device}] assume 1 (synchronous, every SYNC)")
-    entries, length = _pdo_mapping(od, map_index)
-    mapped = {(index, sub): (msub, bit, bits) for msub, index, sub, bit, bits in entries}
-    for label, where, (index, sub), byte_offset, bits, data_type in expected:
-        obj = f"0x{index:04X}:{sub:02X} ({label})"
-        if (index, sub) not in mapped:
-            problems.append(f"{eds}: [{map_index:04X}] does not map {obj}, which {rig} {where} "
-                            f"puts at {_bytes(byte_offset, bits)}")
-            continue
-        msub, bit, eds_bits = mapped[(index, sub)]
-        if bit != 8 * byte_offset or eds_bits != bits:
-            problems.append(f"{eds}: [{map_index:04X}sub{msub}] maps {obj} at {_bytes(bit // 8, eds_bits)} "
-                            f"({eds_bits} bits), but {rig} {where} puts it at "
-                            f"{_bytes(byte_offset, bits)} ({bits} bits)")
-        try:
-            eds_type = od_entry(od, index, sub).data_type
-        except KeyError:
-            problems.append(f"{eds}: {kind} maps {obj}, which the object dictionary does not define")
-            continue
-        if eds_type != data_type:
-            problems.append(f"{eds}: [{index:04X}] {obj} is {_TYPE_NAMES.get(eds_type, hex(eds_type))}, "
-                            f"but {rig} {where} codes it as {_TYPE_NAMES[data_type]}")
-    wanted = {e[2] for e in expected}
-    for msub, index, sub, bit, bits in entries:
-        if (index, sub) not in wanted:
-            problems.append(f"{eds}: [{map_index:04X}sub{msub}] maps 0x{index:04X}:{sub:02X} at "
-                            f"{_bytes(bit // 8, bits)}, which {rig} [{device}] does not know")
-    if length != 8 * dlc:
-        what = "tpdo_dlc" if kind == "TPDO1" else "the controller's valve RPDO DLC"
-        problems.append(f"{eds}: [{map_index:04X}] {kind} maps {length // 8} bytes, but {rig} [{device}] {what} = {dlc}")
-    return problems
+        p = params[name]
+        where = (f"[{device}.{name}] object_index = 0x{p['object_index']:04X}, "
+                 f"object_subindex = {p['object_subindex']}, encoding = \"{p['encoding']}\"")
+        layout.append((name, where, (p["object_index"], p["object_subindex"]), ENCODINGS[p["encoding"]][1]))
+    return layout
 
 
 def check_device_eds(device: str, od, params: dict, *, eds_path: str, rig_path: str) -> list[str]:
-    """Every disagreement between one device's object dictionary (from `eds_path`) and rig.toml's [device]."""
-    layout = _expected_layout(device, params)
-    problems = _check_pdo(od, eds_path, rig_path, device, "TPDO1", layout["tpdo"], layout["tpdo_dlc"],
-                          params["tpdo_cob_id"], params["node_id"])
+    """Every way one device's object dictionary (from `eds_path`) cannot be what rig.toml's [device] needs."""
+    problems = []
+    for what, index, sub, key in (("device type", 0x1000, 0, "device_type"), ("vendor id", 0x1018, 1, "vendor_id"),
+                                  ("product code", 0x1018, 2, "product_code")):
+        entry = _entry(od, index, sub)
+        if entry is None:
+            problems.append(f"{eds_path}: no [{index:04X}sub{sub}] {what}, which {rig_path} [{device}] {key} checks")
+        elif od_value(entry) != params[key]:
+            problems.append(f"{eds_path}: [{index:04X}sub{sub}] {what} is 0x{od_value(entry):08X}, but {rig_path} "
+                            f"[{device}] {key} = 0x{params[key]:08X}: another device")
+    records = [("TPDO1", 0x1800, 0x1A00)] + ([("RPDO1", 0x1400, 0x1600)] if device == "valve" else [])
+    layout = _layout(device, params)
+    per_pdo = {"TPDO1": layout[:2] if device == "valve" else layout, "RPDO1": layout[2:]}
+    for kind, comm, mapping in records:
+        if comm not in od or mapping not in od:
+            problems.append(f"{eds_path}: no {kind} ([{comm:04X}] and [{mapping:04X}]), which {rig_path} "
+                            f"[{device}] needs")
+            continue
+        room = len([s for s in od[mapping].subindices if s > 0])
+        if room < len(per_pdo[kind]):
+            problems.append(f"{eds_path}: [{mapping:04X}] has {room} mapping entries, {rig_path} [{device}] maps "
+                            f"{len(per_pdo[kind])}")
+    for what, where, (index, sub), data_type in layout:
+        obj = f"0x{index:04X}:{sub:02X} ({what})"
+        entry = _entry(od, index, sub)
+        if entry is None:
+            problems.append(f"{eds_path}: no object {obj}, which {rig_path} {where} maps")
+            continue
+        if not entry.pdo_mappable:
+            problems.append(f"{eds_path}: {obj} cannot be mapped to a PDO (PDOMapping=0), but {rig_path} {where} "
+                            f"maps it")
+        if entry.data_type != data_type:
+            problems.append(f"{eds_path}: {obj} is {_TYPE_NAMES.get(entry.data_type, hex(entry.data_type))}, but "
+                            f"{rig_path} {where} codes it as {_TYPE_NAMES[data_type]}")
+    written = [(0x1017, 0, "producer heartbeat time", "heartbeat_period_s")]
     if device == "valve":
-        problems += _check_pdo(od, eds_path, rig_path, device, "RPDO1", layout["rpdo"], layout["rpdo_dlc"],
-                               params["rpdo_cob_id"], params["node_id"])
-    if device == "valve" and 0x1016 not in od:
-        problems.append(f"{eds_path}: no [1016] consumer heartbeat time, but {rig_path} [valve] "
-                        f"consumer_heartbeat_time_s = {params['consumer_heartbeat_time_s']:g} must be set there")
-    if 0x1017 not in od:
-        problems.append(f"{eds_path}: no [1017] producer heartbeat time, but {rig_path} [{device}] "
-                        f"heartbeat_period_s = {params['heartbeat_period_s']:g}")
-    else:
-        heartbeat_ms = od_value(od[0x1017])
-        if heartbeat_ms != round(params["heartbeat_period_s"] * 1000):
-            problems.append(f"{eds_path}: [1017] producer heartbeat time is {heartbeat_ms} ms, but {rig_path} "
-                            f"[{device}] heartbeat_period_s = {params['heartbeat_period_s']:g}")
+        written += [(0x1016, 1, "consumer heartbeat time", "consumer_heartbeat_time_s"),
+                    (0x6042, 0, "device mode", "device_mode"), (0x6043, 0, "control mode", "control_mode")]
+    for index, sub, what, key in written:
+        entry = _entry(od, index, sub)
+        if entry is None or "w" not in entry.access_type:
+            problems.append(f"{eds_path}: no writable [{index:04X}sub{sub}] {what}, which the controller writes "
+                            f"from {rig_path} [{device}] {key}")
     return problems
 
 

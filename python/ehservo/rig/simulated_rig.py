@@ -51,7 +51,6 @@ from ehservo.rig.devices import (
     EMCY_VALVE_FAULT,
     NMT_CODES,
     PERCENT_FULL_SCALE_COUNTS,
-    SIGNAL_OBJECTS,
     VALVE_ACTUAL,
     VALVE_CONTROL_WORD,
     VALVE_DEVICE_MODE,
@@ -60,6 +59,7 @@ from ehservo.rig.devices import (
     Device,
     RigNode,
     encode,
+    signal_object,
 )
 from ehservo.rig.eds import check_device_eds, eds_path
 from ehservo.rig.errors import RigConfigError, RigError
@@ -77,6 +77,7 @@ class RigRecord:
 
     syncs: int = 0
     trace: list = field(default_factory=list)  # (t_s, x_m, u) per SYNC: x at the SYNC, u held until the next
+    states: list = field(default_factory=list)  # the plant's state [x, v, p1, p2, spool, spool rate] per SYNC
     valve_states: list = field(default_factory=list)  # the DSM state after each SYNC's evaluation
     valve_state: str = ValveState.NOT_READY.name
     control_word: Optional[int] = None  # of the last valve RPDO received
@@ -115,9 +116,11 @@ class SimulatedRig:
     when the rig starts (default: the scenario's initial_state.position_m); a
     machine starts wherever it was left, the controller must cope.
 
-    The valve's heartbeat consumer (its 0x1016, commissioned from rig.toml
-    [valve] consumer_heartbeat_time_s) watches the controller on a clock of its
-    own, not on SYNC, which stops with the controller:
+    The devices start factory-fresh (their EDS defaults): the controller
+    configures them by SDO (heartbeats, PDOs, the valve's modes and its
+    consumer heartbeat), and their PDOs take that configuration when NMT starts
+    them. The valve's heartbeat consumer (its 0x1016) watches the controller on
+    a clock of its own, not on SYNC, which stops with the controller:
     watch_controller_in_real_time starts a thread on the monotonic clock (for
     a real bus, ``ehservo rig``); otherwise the caller advances that clock with
     advance_clock(now_s) (the in-process loop, deterministic).
@@ -354,10 +357,6 @@ class SimulatedRig:
         dev.syncs_since_heartbeat = 0
         self.record.nmt[dev.name] = dev.nmt_state
         if dev.name == "valve":
-            # Commissioned (kept in its non-volatile memory, 0x1010): its consumer heartbeat watches the
-            # controller, whatever resets its object dictionary.
-            ms = round(float(self.can_map["valve"]["consumer_heartbeat_time_s"]) * 1000)
-            dev.node.write(0x1016, 1, self._controller_id << 16 | ms)
             self._dsm.boot()
             self._valve_rpdo = None
             self._write_valve_status()
@@ -400,6 +399,10 @@ class SimulatedRig:
                 continue
             dev.nmt_state = state
             self.record.nmt[dev.name] = state
+            if state == "OPERATIONAL":  # its PDOs as the master configured them (SDO), not as the EDS ships
+                dev.node.tpdo.read(from_od=False)
+                dev.node.rpdo.read(from_od=False)
+                self._consumed = consumed_dlcs([d for d in self.devices.values() if d.powered], self._controller_id)
             self._heartbeat(dev)
 
     def _heartbeat(self, dev: Device) -> None:
@@ -467,7 +470,7 @@ class SimulatedRig:
 
     def _sample(self, dev: Device, k: int, values: dict) -> None:
         for signal_name, value in values.items():
-            index, subindex = SIGNAL_OBJECTS[(dev.name, signal_name)]
+            index, subindex = signal_object(self.can_map, dev.name, signal_name)
             dev.node.write(index, subindex,
                            self.faults.reported(dev.name, signal_name, k, encode(self.can_map, dev.name, signal_name, value)))
 
@@ -520,6 +523,7 @@ class SimulatedRig:
                                        data=bytes([0, event[2], 0, 0, 0, 0, 0, 0])))
                 self.record.error_frames.append((t, event[1]))
         self.record.trace.append((t, x, u))
+        self.record.states.append(tuple(float(q) for q in self.state))
         self.record.valve_states.append(self._dsm.state.name)
         self.state = self.plant.step(self.state, u, t, self.period_s, self.substeps)
         self._syncs += 1

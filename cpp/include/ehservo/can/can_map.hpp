@@ -22,6 +22,8 @@ inline constexpr int encoded_size(SignalEncoding e) noexcept { return e == Signa
 // means in SI units (value = raw·scale + offset) and the range a healthy
 // sensor can report. A value outside the range, or NaN, is a fault.
 struct PdoSignal {
+  int object_index = 0;     // the device's object it maps (index, subindex)
+  int object_subindex = 0;
   SignalEncoding encoding = SignalEncoding::kInt32;
   int byte_offset = 0;
   Scalar scale = 1.0;
@@ -31,6 +33,8 @@ struct PdoSignal {
 
   template <class V>
   void visit(V& v) {
+    v("object_index", object_index);
+    v("object_subindex", object_subindex);
     v("encoding", encoding);
     v("byte_offset", byte_offset);
     v("scale", scale);
@@ -53,9 +57,13 @@ struct PdoSignal {
   }
 };
 
-// Every device heartbeats at 0x700 + node_id and is started by NMT.
+// Every device heartbeats at 0x700 + node_id, is configured by SDO (its
+// identity checked, its heartbeat and PDOs written) and started by NMT.
 struct DeviceParams {
   int node_id = 0;
+  std::uint64_t device_type = 0;   // what its 0x1000 must read
+  std::uint64_t vendor_id = 0;     // its 0x1018.1
+  std::uint64_t product_code = 0;  // its 0x1018.2
   int tpdo_cob_id = 0;  // the device's TPDO1, sent on SYNC
   int tpdo_dlc = 0;
   Scalar heartbeat_period_s = 0.05;   // what the device produces (its 0x1017), for the rig
@@ -64,6 +72,9 @@ struct DeviceParams {
   template <class V>
   void visit(V& v) {
     v("node_id", node_id);
+    v("device_type", device_type);
+    v("vendor_id", vendor_id);
+    v("product_code", product_code);
     v("tpdo_cob_id", tpdo_cob_id);
     v("tpdo_dlc", tpdo_dlc);
     v("heartbeat_period_s", heartbeat_period_s);
@@ -80,6 +91,8 @@ struct ValveParams {
   Scalar full_scale_command = 10.0;  // u at 16384 counts (100 %)
   Scalar plausible_spool_max = 1.05;  // |actual| ≤ this × full scale
   Scalar consumer_heartbeat_time_s = 0.15;  // its 0x1016: the controller silent this long, it fails safe
+  int device_mode = 1;   // its 0x6042 (1: setpoint via the bus)
+  int control_mode = 2;  // its 0x6043 (2: spool position, closed loop)
 
   template <class V>
   void visit(V& v) {
@@ -88,6 +101,8 @@ struct ValveParams {
     v("full_scale_command", full_scale_command);
     v("plausible_spool_max", plausible_spool_max);
     v("consumer_heartbeat_time_s", consumer_heartbeat_time_s);
+    v("device_mode", device_mode);
+    v("control_mode", control_mode);
   }
 };
 
@@ -122,6 +137,7 @@ struct BusParams {
   int stale_sync_periods = 3;        // sensor data older than this many SYNCs is a fault
   Scalar enable_timeout_s = 2.0;     // NMT start to valve ACTIVE, or it is a fault
   Scalar shutdown_timeout_s = 0.2;   // at exit: the valve must confirm its safe state within this
+  Scalar sdo_timeout_s = 0.1;        // an SDO request unanswered this long fails the configuration
   Scalar heartbeat_period_s = 0.05;  // the controller's own heartbeat
   Scalar max_bus_load = 0.6;         // predicted worst-case load must stay below
 
@@ -133,6 +149,7 @@ struct BusParams {
     v("stale_sync_periods", stale_sync_periods);
     v("enable_timeout_s", enable_timeout_s);
     v("shutdown_timeout_s", shutdown_timeout_s);
+    v("sdo_timeout_s", sdo_timeout_s);
     v("heartbeat_period_s", heartbeat_period_s);
     v("max_bus_load", max_bus_load);
   }

@@ -45,6 +45,8 @@
 #include "ehservo/can/can_map.hpp"
 #include "ehservo/can/canopen.hpp"
 #include "ehservo/can/cia408_valve.hpp"
+#include "ehservo/can/device_configuration.hpp"
+#include "ehservo/can/sdo_client.hpp"
 #include "ehservo/control/controller_diagnostics.hpp"
 #include "ehservo/control/cylinder_model.hpp"
 #include "ehservo/control/reference_trajectory.hpp"
@@ -52,7 +54,17 @@
 
 namespace ehservo {
 
-enum class NodePhase : std::uint8_t { kStartup, kEnabling, kRunning, kSafe };
+enum class NodePhase : std::uint8_t { kStartup, kConfiguring, kEnabling, kRunning, kSafe };
+
+inline constexpr const char* name(NodePhase p) noexcept {
+  switch (p) {
+    case NodePhase::kStartup: return "startup";
+    case NodePhase::kConfiguring: return "configuring";
+    case NodePhase::kEnabling: return "enabling";
+    case NodePhase::kRunning: return "running";
+    default: return "safe";
+  }
+}
 
 // The rig's devices, in the order of every per-device fault below.
 enum NodeDevice : int { kDeviceValve, kDevicePosition, kDeviceP1, kDeviceP2, kNodeDeviceCount };
@@ -80,7 +92,8 @@ enum NodeFault : int {
   kFaultStall,                  // a tick later than stale_sync_periods periods (detail: periods)
   kFaultSpoolFollowing,         // the spool off its setpoint beyond the band for the time
   kFaultPositionFollowing,      // the piston off its reference beyond the band for the time
-  kNodeFaultCount
+  kFaultConfiguration,          // + device: its start-up configuration failed (failure() says how)
+  kNodeFaultCount = kFaultConfiguration + 4
 };
 using NodeFaultMask = std::uint64_t;
 inline constexpr NodeFaultMask fault_bit(int fault) noexcept { return NodeFaultMask{1} << fault; }
@@ -131,6 +144,10 @@ inline constexpr NodeFaultInfo kNodeFaults[kNodeFaultCount] = {
     {"stall", 0x8110, detail::kRegComm},  // a loop overrun: what arrived across it is lost as data
     {"spool_following", 0xFF04, detail::kRegProfile},
     {"position_following", 0xFF05, detail::kRegVendor},
+    {"configuration_valve", 0xFF06, detail::kRegVendor},  // manufacturer: device configuration refused
+    {"configuration_position", 0xFF06, detail::kRegVendor},
+    {"configuration_p1", 0xFF06, detail::kRegVendor},
+    {"configuration_p2", 0xFF06, detail::kRegVendor},
 };
 
 struct NodeCounters {
@@ -145,6 +162,7 @@ struct NodeCounters {
   std::uint64_t device_emcy = 0;  // EMCYs received from the devices (error resets included)
   std::uint64_t read_errors = 0;
   std::uint64_t nmt_starts = 0;
+  std::uint64_t sdo_transfers = 0;  // SDO transfers completed (configuration, reads back included)
   std::uint64_t emcy_sent = 0;    // the node's own, error resets included
   std::uint64_t faults = 0;       // faults latched (each bit once until a reset)
   std::uint64_t syncs = 0;
@@ -177,7 +195,10 @@ class ControllerNode {
   // Allocates nothing, here or later.
   ControllerNode(const CanMap& map, const TrajectoryParams& trajectory, Controller controller) noexcept
       : map_(map), trajectory_(trajectory), controller_(std::move(controller)) {
-    for (int d = 0; d < kNodeDeviceCount; ++d) node_ids_[d] = static_cast<std::uint8_t>(device(d).node_id);
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      node_ids_[d] = static_cast<std::uint8_t>(device(d).node_id);
+      plans_[d] = configuration_plan(map_, d);
+    }
   }
 
   // Arms every timer at t and begins from boot-up. Faults already latched
@@ -250,6 +271,7 @@ class ControllerNode {
     for (int d = 0; d < kNodeDeviceCount; ++d) {
       if (f.id == canopen::heartbeat_cob_id(node_ids_[d])) return on_heartbeat(d, f, t);
       if (f.id == canopen::emcy_cob_id(node_ids_[d])) return on_device_emcy(d, f);
+      if (sdo_[d].on_frame(f)) return;
     }
     ++counters_.unknown;
   }
@@ -272,10 +294,14 @@ class ControllerNode {
           send(out, canopen::heartbeat(own_id(), canopen::NmtState::kBootUp));
           booted_ = booted_now = true;
         }
-        nmt_state_ = canopen::NmtState::kOperational;
-        start_pending_ = (1u << kNodeDeviceCount) - 1;  // NMT start to each device, below
-        phase_ = NodePhase::kEnabling;
+        nmt_state_ = canopen::NmtState::kPreOperational;
+        phase_ = NodePhase::kConfiguring;
         enable_started_ = t;
+        configure_step(t, out);
+        break;
+      case NodePhase::kConfiguring:
+        configure_step(t, out);
+        if (phase_ == NodePhase::kEnabling) enable_step(t, out);
         break;
       case NodePhase::kEnabling:
         enable_step(t, out);
@@ -286,6 +312,10 @@ class ControllerNode {
       case NodePhase::kSafe:
         safe_state(out);
         break;
+    }
+    if (faults_ && phase_ != NodePhase::kSafe) {  // latched by the phase's own work: safe in this tick too
+      phase_ = NodePhase::kSafe;
+      safe_state(out);
     }
     send_nmt_starts(out);  // before SYNC: a device started now answers this SYNC
     send(out, canopen::sync());
@@ -351,6 +381,8 @@ class ControllerNode {
   const NodeSample& sample() const noexcept { return sample_; }
   const CanMap& can_map() const noexcept { return map_; }
   const TrajectoryApproach& approach() const noexcept { return approach_; }
+  // How device d's start-up configuration failed (kind kNone: it did not).
+  const ConfigFailure& configuration_failure(int d) const noexcept { return failure_[d]; }
   const ControllerDiagnostics& diagnostics() const noexcept { return controller_.diagnostics(); }
 
  private:
@@ -372,6 +404,12 @@ class ControllerNode {
     for (std::uint64_t& s : updated_at_sync_) s = counters_.syncs;
     fresh_ = 0;
     start_pending_ = 0;
+    configured_ = 0;
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      step_[d] = 0;
+      reading_back_[d] = false;
+      sdo_[d] = SdoClient{};
+    }
     enable_started_ = t;
     valve_ = cia408::ValveState::kNotReady;
     command_ = cia408::kCommandInit;
@@ -411,10 +449,15 @@ class ControllerNode {
     const bool operational = f.data[0] == static_cast<std::uint8_t>(canopen::NmtState::kOperational);
     operational_[d] = operational;
     if (operational) return;
-    if (phase_ == NodePhase::kRunning)
+    if (phase_ == NodePhase::kRunning) {
       latch(kFaultNotOperational + d);
-    else if (phase_ == NodePhase::kEnabling)
-      start_pending_ |= 1u << d;  // booted late or dropped out: start it (again)
+    } else if (phase_ == NodePhase::kConfiguring || phase_ == NodePhase::kEnabling) {
+      if (f.data[0] == static_cast<std::uint8_t>(canopen::NmtState::kBootUp)) {
+        reconfigure(d);  // it (re)booted: its configuration is gone
+      } else if (configured_ & (1u << d)) {
+        start_pending_ |= 1u << d;  // configured, but dropped out: start it again
+      }
+    }
   }
 
   void on_device_emcy(int d, const CanFrame& f) noexcept {
@@ -510,6 +553,92 @@ class ControllerNode {
     }
   }
 
+  void reconfigure(int d) noexcept {
+    configured_ &= ~(1u << d);
+    start_pending_ &= ~(1u << d);
+    step_[d] = 0;
+    reading_back_[d] = false;
+    sdo_[d] = SdoClient{};
+    phase_ = NodePhase::kConfiguring;
+  }
+
+  // Every device not yet configured: the result of its transfer (answered
+  // by now, or timed out), then its next request; a device done is started
+  // (NMT start), and once all are the node enables the valve.
+  void configure_step(Scalar t, NodeFrames& out) noexcept {
+    // First every ended transfer is judged, so that a refusal latched here
+    // keeps every request of this tick, of any device, off the bus.
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      if (configured_ & (1u << d)) continue;
+      SdoClient& sdo = sdo_[d];
+      sdo.expire(t);
+      if (!sdo.busy() && sdo.state() != SdoClient::State::kIdle) advance(d);
+    }
+    if (faults_) return;
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      if (configured_ & (1u << d)) continue;
+      SdoClient& sdo = sdo_[d];
+      if (!sdo.busy()) {
+        const ConfigStep& st = plans_[d].steps[step_[d]];
+        if (st.write && !reading_back_[d])
+          sdo.download_u32(node_ids_[d], st.index, st.sub, st.value, st.size, map_.bus.sdo_timeout_s);
+        else
+          sdo.upload(node_ids_[d], st.index, st.sub, map_.bus.sdo_timeout_s);
+      }
+      if (out.size() >= kNodeFramesCapacity - 3) continue;  // room for SYNC, heartbeat and an EMCY
+      FrameList<1> request;
+      sdo.poll(t, request);
+      for (const CanFrame& f : request) send(out, f);
+    }
+    if (configured_ == (1u << kNodeDeviceCount) - 1 && phase_ == NodePhase::kConfiguring) {
+      nmt_state_ = canopen::NmtState::kOperational;  // from here on it sends PDOs
+      phase_ = NodePhase::kEnabling;
+    }
+  }
+
+  // The transfer of device d has ended: on to the next step, or the
+  // configuration failed (latched, and the abort of a timed-out transfer
+  // is not sent: nothing but the safe state goes out from here on).
+  void advance(int d) noexcept {
+    SdoClient& sdo = sdo_[d];
+    const ConfigStep& st = plans_[d].steps[step_[d]];
+    ConfigFailure& fail = failure_[d];
+    if (sdo.state() != SdoClient::State::kDone) {
+      fail.kind = sdo.state() == SdoClient::State::kTimedOut ? ConfigFailure::kTimeout : ConfigFailure::kAbort;
+      fail.step = st;
+      fail.abort_code = sdo.abort_code();
+      refuse(d, st);
+      return;
+    }
+    ++counters_.sdo_transfers;
+    if (st.write && !reading_back_[d]) {  // written: read it back
+      reading_back_[d] = true;
+      sdo = SdoClient{};
+      return;
+    }
+    const std::uint32_t mask = st.size >= 4 ? 0xFFFFFFFFu : (1u << (8 * st.size)) - 1;
+    if ((sdo.value_u32() & mask) != (st.value & mask)) {
+      fail.kind = ConfigFailure::kMismatch;
+      fail.step = st;
+      fail.read = sdo.value_u32() & mask;
+      refuse(d, st);
+      return;
+    }
+    reading_back_[d] = false;
+    sdo = SdoClient{};
+    if (++step_[d] == plans_[d].count) {
+      configured_ |= 1u << d;
+      start_pending_ |= 1u << d;  // configured: start it
+    }
+  }
+
+  void refuse(int d, const ConfigStep& st) noexcept {
+    if (!(faults_ & fault_bit(kFaultConfiguration + d)))
+      detail_[kFaultConfiguration + d] = static_cast<std::uint32_t>(st.index) << 8 | st.sub;
+    latch(kFaultConfiguration + d);
+    sdo_[d] = SdoClient{};
+  }
+
   void enable_step(Scalar t, NodeFrames& out) noexcept {
     bool all_operational = true;
     for (bool op : operational_) all_operational = all_operational && op;
@@ -600,6 +729,12 @@ class ControllerNode {
   NodeFaultMask unreported_ = 0;  // latched, EMCY not yet sent
   std::uint32_t detail_[kNodeFaultCount] = {};  // the EMCY's detail of each fault
   std::uint32_t fresh_ = 0;       // devices heard from since enabling began, by bit
+  std::uint32_t configured_ = 0;  // devices whose configuration is done, by bit
+  DeviceConfigurationPlan plans_[kNodeDeviceCount];
+  SdoClient sdo_[kNodeDeviceCount];
+  int step_[kNodeDeviceCount] = {};
+  bool reading_back_[kNodeDeviceCount] = {};
+  ConfigFailure failure_[kNodeDeviceCount];
   std::uint32_t start_pending_ = 0;  // devices to send NMT start to, by bit
   int read_errors_in_a_row_ = 0;
   Scalar heartbeat_seen_[kNodeDeviceCount] = {};

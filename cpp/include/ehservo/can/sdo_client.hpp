@@ -83,24 +83,28 @@ class SdoClient {
     download(node, index, sub, bytes, n, timeout_s);
   }
 
-  // Appends the transfer's next request to `out` (a FrameList), if one is
-  // due; times it out `timeout_s` after its request went out unanswered; and
-  // sends the abort a protocol error of the server calls for.
+  // Times the transfer out `timeout_s` after its request went out
+  // unanswered; the abort that tells the server goes out with the next
+  // poll(). Apart from poll() so that a caller can decide on the outcome
+  // before it sends anything.
+  void expire(Scalar t) noexcept {
+    if (state_ == State::kBusy && awaiting_ && t - sent_at_ > timeout_s_) {
+      abort_code_ = 0x05040000;
+      state_ = State::kTimedOut;
+      abort_pending_ = true;
+    }
+  }
+
+  // Times the transfer out (expire), then appends to `out` (a FrameList) the
+  // pending abort or the transfer's next request, if one is due.
   template <class Frames>
   void poll(Scalar t, Frames& out) noexcept {
+    expire(t);
     if (abort_pending_) {
       abort_pending_ = false;
       send_abort(out);
     }
-    if (state_ != State::kBusy) return;
-    if (awaiting_) {
-      if (t - sent_at_ > timeout_s_) {
-        abort_code_ = 0x05040000;
-        state_ = State::kTimedOut;
-        send_abort(out);
-      }
-      return;
-    }
+    if (state_ != State::kBusy || awaiting_) return;
     CanFrame f;
     f.id = canopen::sdo_request_cob_id(node_);
     f.dlc = 8;

@@ -45,6 +45,10 @@ struct RigLoadResult {
 namespace detail {
 
 inline void validate_signal(Validator& v, const std::string& k, const PdoSignal& s, int dlc) {
+  if (s.object_index < 0x1000 || s.object_index > 0xFFFF)
+    v.fail(k + ".object_index", std::to_string(s.object_index) + " must lie in [0x1000, 0xFFFF]");
+  if (s.object_subindex < 0 || s.object_subindex > 0xFF)
+    v.fail(k + ".object_subindex", std::to_string(s.object_subindex) + " must lie in [0, 255]");
   if (s.byte_offset < 0 || s.byte_offset + encoded_size(s.encoding) > dlc)
     v.fail(k + ".byte_offset", std::to_string(s.byte_offset) + " + " + std::to_string(encoded_size(s.encoding)) +
                                    " bytes must fit in the PDO's tpdo_dlc = " + std::to_string(dlc));
@@ -81,6 +85,11 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
                                                 {m.valve.rpdo_cob_id, "valve.rpdo_cob_id"}};
   for (const Named& n : devices) {
     const DeviceParams& d = *n.d;
+    for (const auto& [value, key] : {std::pair{d.device_type, ".device_type"}, std::pair{d.vendor_id, ".vendor_id"},
+                                     std::pair{d.product_code, ".product_code"}})
+      if (value > 0xFFFFFFFFu) v.fail(n.key + key, std::to_string(value) + " does not fit the 32 bits of its object");
+    if (!(d.heartbeat_period_s * 1000 <= 65535))
+      v.fail(n.key + ".heartbeat_period_s", format_real(d.heartbeat_period_s) + " s does not fit 0x1017's 16-bit ms");
     ids.push_back({d.node_id, n.key + ".node_id"});
     cobs.push_back({d.tpdo_cob_id, n.key + ".tpdo_cob_id"});
     cobs.push_back({0x700 + d.node_id, n.key + "'s heartbeat"});
@@ -115,6 +124,21 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
   validate_signal(v, "position_sensor.velocity", m.position_sensor.velocity, m.position_sensor.device.tpdo_dlc);
   validate_signal(v, "pressure_p1.pressure", m.pressure_p1.pressure, m.pressure_p1.device.tpdo_dlc);
   validate_signal(v, "pressure_p2.pressure", m.pressure_p2.pressure, m.pressure_p2.device.tpdo_dlc);
+  // The node maps the signals in byte order from byte 0: they must tile the PDO.
+  const PdoSignal& pos = m.position_sensor.position;
+  const PdoSignal& vel = m.position_sensor.velocity;
+  const PdoSignal& first = pos.byte_offset <= vel.byte_offset ? pos : vel;
+  const PdoSignal& second = pos.byte_offset <= vel.byte_offset ? vel : pos;
+  if (first.byte_offset != 0 || second.byte_offset != encoded_size(first.encoding) ||
+      second.byte_offset + encoded_size(second.encoding) != m.position_sensor.device.tpdo_dlc)
+    v.fail("position_sensor.tpdo_dlc", "position and velocity must fill the PDO from byte 0 without a gap");
+  for (const auto& [p, key] : {std::pair{&m.pressure_p1, "pressure_p1"}, std::pair{&m.pressure_p2, "pressure_p2"}})
+    if (p->pressure.byte_offset != 0 || encoded_size(p->pressure.encoding) != p->device.tpdo_dlc)
+      v.fail(std::string(key) + ".tpdo_dlc", "the pressure must fill the PDO from byte 0");
+  for (const auto& [mode, key] : {std::pair{m.valve.device_mode, "valve.device_mode"},
+                                  std::pair{m.valve.control_mode, "valve.control_mode"}})
+    if (mode < -128 || mode > 127) v.fail(key, std::to_string(mode) + " does not fit its INTEGER8 object");
+  v.positive("bus.sdo_timeout_s", b.sdo_timeout_s);
   const SupervisionParams& sv = m.supervision;
   if (sv.read_error_limit < 1)
     v.fail("supervision.read_error_limit", std::to_string(sv.read_error_limit) + " must be >= 1");
