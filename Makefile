@@ -76,9 +76,13 @@ fuzz-long:
 	  > build/fuzz/fuzz-long.log 2>&1 || { tail -60 build/fuzz/fuzz-long.log; exit 1; }
 	tail -7 build/fuzz/fuzz-long.log
 
-# The benchmarks: bench/results.json and bench/results.md (about 5 minutes).
+# The benchmarks: bench/results.{json,md} (about 5 minutes), then memory and time of long runs against their
+# simulated duration, 10 s to 1 h: bench/long_runs.{json,md} (about 2 minutes), then Monte Carlo throughput,
+# Dask against the bare C++ pool and 1 against 2 workers: bench/montecarlo.{json,md} (about 3 minutes).
 bench: setup
 	.venv/bin/python bench/run_bench.py
+	.venv/bin/python bench/long_runs.py
+	.venv/bin/python bench/montecarlo_bench.py
 
 # The 1 h soak of ehservo-rt --sim at 1 kHz with telemetry on: bench/soak.{json,md}.
 bench-soak: setup

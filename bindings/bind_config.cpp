@@ -83,6 +83,13 @@ void bind_config(py::module_& m) {
       .def_property_readonly("controller_period_s",
                              [](const CaseConfig& c) { return c.simulation.controller_period_s; })
       .def_property_readonly("metrics_window_s", [](const CaseConfig& c) { return c.metrics.window_s; })
+      .def_property_readonly(
+          "settle_bound_m",
+          [](const CaseConfig& c) -> std::optional<Scalar> {
+            const Scalar b = settle_bound_m(c);
+            return std::isnan(b) ? std::nullopt : std::optional<Scalar>(b);
+          },
+          "ρ∞ of the settle time: C1's performance.rho_inf_m, else the first controller's; None if none has one.")
       .def_property_readonly("theta_true", [](const CaseConfig& c) { return ParameterVector(c.plant.theta()); },
                              "θ of the simulated plant's physics, eq. (5).")
       .def_property_readonly("theta_min", [](const CaseConfig& c) { return ParameterVector(c.parameter_box.min); })

@@ -29,3 +29,24 @@ def test_every_benchmark_runs_and_reports(tmp_path):
                 "cyclictest_over_period"} <= set(loop)
     assert r["memory"]["ehservo_rt_loop_heap_allocations"] == 0
     assert "## Goals" in (tmp_path / "results.md").read_text()
+
+
+def test_the_long_run_benchmark_runs_and_every_trace_option_gives_the_same_max_error(tmp_path):
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "long_runs.py"), "--quick", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    points = json.loads((tmp_path / "long_runs.json").read_text())
+    assert set(points) == {"no trace", "trace every 100", "full trace"}
+    assert all(p["max_rss_kib"] > 0 and p["wall_s"] > 0 for ps in points.values() for p in ps)
+    assert "the same with every trace option at every duration: yes" in (tmp_path / "long_runs.md").read_text()
+
+
+def test_the_montecarlo_benchmark_runs(tmp_path):
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "montecarlo_bench.py"), "--quick", "--out",
+                          str(tmp_path)], capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    r = json.loads((tmp_path / "montecarlo.json").read_text())
+    for key in ("single_runs_per_s", "bare_1_threads_runs_per_s", "dask_1_workers_runs_per_s",
+                "runs_per_s_per_core", "dask_overhead", "dask_scaling_1_to_2"):
+        assert key in r
+    assert r["single_runs_per_s"] > 0 and r["dask_1_workers_runs_per_s"] > 0

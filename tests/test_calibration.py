@@ -19,7 +19,6 @@ import pytest
 import ehservo
 from ehservo import calibration, cli, paper
 from ehservo.cluster import ClusterError, dask_client
-from ehservo.metrics import tracking_metrics
 from ehservo.scenarios import config_root
 from ehservo.variants import VariantError, load_variant
 
@@ -183,7 +182,7 @@ def test_the_first_profile_variant_gives_back_the_tables_ehservo_printed_before(
     config = ehservo.load_case(case, variant.overrides_for(f"case{case}"))
     printed = {}
     for key in config.controller_keys:
-        m = tracking_metrics(ehservo.simulate(config, key), config)
+        m = ehservo.simulate(config, key, trace=False).metrics
         printed[key] = (f"{m['max_abs_e']:.2e}", f"{m['rms_e']:.2e}")
     assert printed == FIRST_TABLES[case]
 

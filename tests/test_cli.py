@@ -128,6 +128,12 @@ BAD_INPUT = [
     (["simulate", CASE1, "--set", "simulation.duration_s={a = 1}"], "cannot override"),
     (["simulate", CASE1, "--set", "simulation.bogus_s=1.0"], "simulation.bogus_s"),
     (["simulate", CASE1, "--set", "simulation.duration_s=-1.0"], "simulation.duration_s"),
+    (["simulate", CASE1, "--trace-every", "0"], "--trace-every 0: must be at least 1"),
+    (["simulate", CASE1, "--trace-every", "x"], "argument --trace-every: invalid int value"),
+    (["simulate", CASE1, "--trace-every", "5", "--no-trace"], "not allowed with argument"),
+    (["reproduce", "--case", "2", "--no-trace", "--trace-every", "5"], "not allowed with argument"),
+    # 1e9 samples of 26 channels for each of Case 2's five controllers: refused before any run.
+    (["simulate", CASE2, "--set", "simulation.duration_s=1e5"], "would need 1.04 TB"),
 ]
 
 
@@ -197,3 +203,40 @@ def test_python_dash_m(tmp_path):
     assert "'7'" in lines[0] and "all" in lines[0]
     ok = subprocess.run([sys.executable, "-m", "ehservo", "--help"], capture_output=True, text=True, check=False)
     assert ok.returncode == 0 and "reproduce" in ok.stdout and "simulate" in ok.stdout
+
+
+def test_trace_every_decimates_the_trace_csv_and_figures_but_not_the_metrics(tmp_path, capsys):
+    common = ["simulate", CASE2, "--controller", "C1", "--set", "simulation.duration_s=6.0"]
+    assert cli.main(common + ["--out", str(tmp_path / "full")]) == 0
+    assert cli.main(common + ["--trace-every", "100", "--out", str(tmp_path / "every100")]) == 0
+    capsys.readouterr()
+    full = json.loads((tmp_path / "full" / "case2.json").read_text(encoding="utf-8"))
+    decimated = json.loads((tmp_path / "every100" / "case2.json").read_text(encoding="utf-8"))
+    assert decimated["controllers"] == full["controllers"]  # max |e| from the stream, never the decimated trace
+    assert decimated["overrides"]["simulation.trace_every"] == 100
+    comments, _, data = read_csv(tmp_path / "every100" / "case2_traces.csv")
+    assert data.shape[0] == 600  # 60000 samples, one row in 100
+    assert any("one row per 100 controller samples" in c for c in comments)
+    assert np.allclose(np.diff(data[:, 0]), 0.01)
+    assert (tmp_path / "every100" / "case2_error.png").exists()
+    summary = (tmp_path / "every100" / "case2_summary.md").read_text(encoding="utf-8")
+    assert "one row per 100 controller samples" in summary
+
+
+def test_no_trace_writes_metrics_only(tmp_path, capsys):
+    out = tmp_path / "none"
+    assert cli.main(["simulate", CASE2, "--controller", "C1", "--no-trace", "--set", "simulation.duration_s=6.0",
+                     "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == ["case2.json", "case2_summary.md"]
+    record = json.loads((out / "case2.json").read_text(encoding="utf-8"))["controllers"]["C1"]
+    assert isinstance(record["max_abs_e"], float)
+    assert "No trace kept" in (out / "case2_summary.md").read_text(encoding="utf-8")
+
+
+def test_the_trace_figures_say_they_are_decimated():
+    config = ehservo.load_case(2, {"simulation.duration_s": 6.0})
+    drawn = cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1", trace_every=10)}, "Case 2")
+    assert "one sample in 10, every 0.001 s; metrics from every sample" in drawn.caption
+    full = cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1")}, "Case 2")
+    assert full.caption == ""

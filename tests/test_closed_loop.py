@@ -212,8 +212,10 @@ def test_realistic_rig_example_runs_clean():
 def test_study_command_writes_its_tables(tmp_path):
     from ehservo.cli import main
 
-    assert main(["study", "--out", str(tmp_path)]) == 0
+    assert main(["study", "--plants", "4", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "study.md").read_text()
-    for heading in ("Funnel-violation share", "What the networks add", "Initial estimates", "Sampled-loop margin"):
+    for heading in ("Funnel-violation share", "What the networks add", "Initial estimates", "Sampled-loop margin",
+                    "Robustness over 4 plants"):
         assert heading in text
+    assert text.count("| paper gains, 10 kHz, no delay |") == 1 and "| tuned, 1 kHz, 1 period of delay |" in text
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.json", "study.md"]

@@ -1,4 +1,5 @@
-"""ehservo.metrics on synthetic traces with known answers, and on one real run."""
+"""The metrics: the NumPy oracle (trace_metrics.py) on synthetic traces with known answers, then the C++
+streaming metrics that ehservo reports (SimulationResult.metrics) against that oracle on real runs."""
 
 import json
 import math
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 
 import ehservo
-from ehservo.metrics import METRIC_KEYS, rho_inf_of, settle_time, tracking_metrics
+from ehservo.metrics import METRIC_KEYS
+from trace_metrics import rho_inf_of, settle_time, tracking_metrics
 
 CH = {name: i for i, name in enumerate(ehservo.TRACE_CHANNELS)}
 H = 0.01  # s, the fake controller period
@@ -145,15 +147,113 @@ def test_wrong_layout_is_rejected():
 
 def test_real_run_gives_json_ready_values():
     config = ehservo.load_case(2)
-    c1 = tracking_metrics(ehservo.simulate(config, "C1"), config)
-    pid = tracking_metrics(ehservo.simulate(config, "PID"), config)
+    c1 = ehservo.simulate(config, "C1", trace=False).metrics
+    pid = ehservo.simulate(config, "PID", trace=False).metrics
     for m in (c1, pid):
-        assert list(m) == list(METRIC_KEYS)
+        assert list(m)[: len(METRIC_KEYS)] == list(METRIC_KEYS)
         assert isinstance(m["diverged"], bool)
         for key in METRIC_KEYS[:7]:
-            assert isinstance(m[key], float) and math.isfinite(m[key]) and m[key] == m[key]
+            assert isinstance(m[key], float) and math.isfinite(m[key])
         json.dumps(m, allow_nan=False)
     assert isinstance(c1["funnel_violation_share"], float)
     assert 0.0 <= c1["funnel_violation_share"] <= 1.0
     assert pid["funnel_violation_share"] is None
     assert c1["max_abs_e"] >= c1["mean_abs_e"] >= abs(c1["mean_e"])
+
+
+# -- the stream against the trace ------------------------------------------------------------------------------
+
+def assert_same_metrics(stream: dict, trace: dict) -> None:
+    """The stream's metrics equal the oracle's from the full trace: extremes exactly, sums to rounding."""
+    for key in METRIC_KEYS:
+        a, b = stream[key], trace[key]
+        if a is None or b is None or isinstance(a, bool) or key.startswith("max_") or key == "settle_time_s":
+            assert a == b, key
+        else:
+            assert a == pytest.approx(b, rel=1e-12, abs=0.0), key
+
+
+def assert_same_whole_run_u(result, config) -> None:
+    """run_max_abs_u and saturated_share against the trace's u over every row."""
+    u = np.asarray(result.trace)[:, CH["u"]]
+    limit = config.to_dict()["plant"]["valve"]["saturation_v"]
+    finite = u[np.isfinite(u)]
+    assert result.metrics["run_max_abs_u"] == (float(np.max(np.abs(finite))) if finite.size else None)
+    with np.errstate(invalid="ignore"):
+        assert result.metrics["saturated_share"] == pytest.approx(float(np.mean(~(np.abs(u) < limit))), abs=0.0)
+
+
+@pytest.mark.parametrize("case", [1, 2, 3])
+def test_stream_equals_trace_for_every_controller(case):
+    config = ehservo.load_case(case)
+    for key in config.controller_keys:
+        result = ehservo.simulate(config, key)
+        assert result.trace_every == 1
+        assert_same_metrics(result.metrics, tracking_metrics(result, config))
+        assert_same_whole_run_u(result, config)
+
+
+def test_the_saturated_share_counts_u_beyond_the_rated_input_clipped_or_not():
+    """Case 1's PPNARC at 0.21 ms spikes past ±10 V (the margin table); the plant has no saturation."""
+    config = ehservo.load_case(1, {"simulation.controller_period_s": 2.1e-4, "simulation.plant_substeps": 3})
+    result = ehservo.simulate(config, "C1")
+    assert result.metrics["saturated_share"] > 0  # the premise
+    assert_same_whole_run_u(result, config)
+
+
+def test_stream_equals_trace_for_diverged_runs():
+    """At 2 ms Case 2's PPNARC family diverges within a few samples and its ARC+ESO+NN at 0.88 s: each window
+    is the last before it stopped, the diverging sample included."""
+    config = ehservo.load_case(2, {"simulation.controller_period_s": 2e-3})
+    diverged = 0
+    for key in config.controller_keys:
+        result = ehservo.simulate(config, key)
+        diverged += result.diverged
+        assert_same_metrics(result.metrics, tracking_metrics(result, config))
+        assert_same_whole_run_u(result, config)
+    assert diverged >= 2  # the premise: the test does reach the diverged path
+
+
+def test_a_decimated_trace_keeps_every_nth_row_and_changes_no_metric():
+    config = ehservo.load_case(2)
+    full = ehservo.simulate(config, "C1")
+    decimated = ehservo.simulate(config, "C1", trace_every=100)
+    none = ehservo.simulate(config, "C1", trace=False)
+    assert decimated.trace_every == 100 and none.trace_every == 0
+    assert np.array_equal(np.asarray(decimated.trace), np.asarray(full.trace)[::100], equal_nan=True)
+    assert np.asarray(none.trace).shape == (0, len(CH))
+    assert decimated.metrics == full.metrics == none.metrics  # bit for bit: the same samples, the same sums
+
+
+def test_the_scenario_file_sets_the_trace_and_the_call_overrides_it():
+    config = ehservo.load_case(2, {"simulation.trace_every": 50, "simulation.duration_s": 6.0})
+    assert ehservo.simulate(config, "C1").trace_every == 50
+    assert np.asarray(ehservo.simulate(config, "C1").trace).shape[0] == 60000 // 50
+    assert ehservo.simulate(config, "C1", trace_every=7).trace_every == 7
+    off = ehservo.load_case(2, {"simulation.trace": False, "simulation.duration_s": 6.0})
+    assert ehservo.simulate(off, "C1").trace_every == 0
+    assert ehservo.simulate(off, "C1", trace=True).trace_every == 1
+
+
+def test_bad_trace_options_are_refused():
+    config = ehservo.load_case(2)
+    with pytest.raises(ValueError, match="trace_every must be at least 1"):
+        ehservo.simulate(config, "C1", trace_every=0)
+    with pytest.raises(ehservo.ConfigError, match="simulation.trace_every"):
+        ehservo.load_case(2, {"simulation.trace_every": 0})
+    with pytest.raises(ehservo.ConfigError, match="simulation.trace"):
+        ehservo.load_case(2, {"simulation.trace": 1})
+
+
+def test_a_trace_that_would_not_fit_is_refused_before_the_run():
+    """1e9 samples (a day at 10 kHz) of 26 channels: 208 GB. Refused at once, naming the need and the way out;
+    with no trace the same scenario would run (not done here: it is a day of simulated time)."""
+    config = ehservo.load_case(2, {"simulation.duration_s": 1e5})
+    with pytest.raises(MemoryError) as refused:
+        ehservo.simulate(config, "C1")
+    message = str(refused.value)
+    assert "208 GB" in message and "--trace-every" in message and "--no-trace" in message
+    assert "simulation.trace = false" in message
+    assert ehservo.trace_refusal(config) == message.split(": ", 1)[1]
+    off = ehservo.load_case(2, {"simulation.duration_s": 1e5, "simulation.trace": False})
+    assert ehservo.trace_refusal(off, 4) == ""

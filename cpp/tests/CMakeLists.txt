@@ -6,7 +6,8 @@
 #                           CAN node built from a loaded rig
 #   ehservo_controller_tests  closed loops: the real-time contract (no heap
 #                           use in the step, EIGEN_RUNTIME_NO_MALLOC and a
-#                           counting operator new), determinism, PPRC
+#                           counting operator new), determinism, PPRC,
+#                           the batch runner
 #   ehservo_header_tests    every header compiled on its own against only the
 #                           subsystems it may use (built by its test, not by
 #                           the default build; see below)
@@ -60,6 +61,7 @@ ehservo_add_test(ehservo_unit_tests
     test_pid.cpp
     test_adaptive_robust_law.cpp
     test_simulator.cpp
+    test_run_metrics.cpp
     test_turning_phasor.cpp
     test_trajectory_approach.cpp
     test_spsc_ring.cpp
@@ -75,7 +77,7 @@ ehservo_add_test(ehservo_config_tests
 # routes eigen_assert to a counter, so the check also works under NDEBUG.
 ehservo_add_test(ehservo_controller_tests
   SOURCES test_controllers.cpp
-  LIBS ehservo::config
+  LIBS ehservo::config Threads::Threads
   DEFINITIONS EIGEN_RUNTIME_NO_MALLOC)
 
 # ---- every header on its own, seeing only what its subsystem may ----------

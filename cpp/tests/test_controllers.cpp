@@ -38,7 +38,9 @@ void eigen_assertion_failed(const char* expression, const char* file, int line) 
 #include "ehservo/control/ppnarc.hpp"
 #include "ehservo/plant/asymmetric_cylinder.hpp"
 #include "ehservo/plant/position_sensor.hpp"
+#include "ehservo/sim/batch_runner.hpp"
 #include "ehservo/sim/simulator.hpp"
+#include "test_support.hpp"
 
 using namespace ehservo;
 
@@ -247,7 +249,8 @@ Trace simulate_fresh(const CaseConfig& c, Controller& ctrl, double duration_s) {
   Trace trace;
   trace.allocate(sim.samples());
   const AsymmetricCylinder plant(c.plant, c.disturbances);
-  simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, sim, trace);
+  StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+  simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, sim, trace, metrics);
   return trace;
 }
 
@@ -345,23 +348,24 @@ TEST_CASE("real-time: the case-1 funnel from an initial error, and case 3 with n
   }
 }
 
-TEST_CASE("real-time: simulate() into a preallocated trace allocates nothing") {
+TEST_CASE("real-time: simulate() into a preallocated trace and metrics allocates nothing") {
   const CaseConfig& c = load("case3.toml");  // the sensor noise path too
   const SimulationParams sim = short_run(c, 1.0);
   const AsymmetricCylinder plant(c.plant, c.disturbances);
   Ppnarc ctrl = make_ppnarc(c, "C1");
   Trace trace;
-  trace.allocate(sim.samples());  // setup: the one allocation
+  trace.allocate(sim.samples());  // setup: the allocations
+  StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
   {
     NoAllocationWindow window;
-    simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, sim, trace);
+    simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, sim, trace, metrics);
   }
   check_no_allocations();
   CHECK(trace.rows_written == sim.samples());
   CHECK_FALSE(trace.diverged);
-  CHECK(trace.data.allFinite() == false);  // NaN cells: ESO channel unused by PPNARC…
-  CHECK(trace.data.col(kObserverDisturbance).array().isNaN().all());
-  CHECK(trace.data.leftCols<kObserverDisturbance>().allFinite());  // …but every other channel finite
+  CHECK(trace.written().allFinite() == false);  // NaN cells: ESO channel unused by PPNARC…
+  CHECK(trace.written().col(kObserverDisturbance).array().isNaN().all());
+  CHECK(trace.written().leftCols<kObserverDisturbance>().allFinite());  // …but every other channel finite
 }
 
 // ---- determinism --------------------------------------------------------------
@@ -388,7 +392,7 @@ TEST_CASE("simulate(): two runs with the same inputs are bit-identical") {
     const Trace first = simulate_fresh(c, a, 1.0);
     const Trace again = simulate_fresh(c, a, 1.0);
     CHECK(bit_identical(first, again));
-    CHECK(first.data.col(kObserverDisturbance).allFinite());
+    CHECK(first.written().col(kObserverDisturbance).allFinite());
   }
   SUBCASE("case 1 PID") {
     const CaseConfig& c = load("case1.toml");
@@ -412,15 +416,15 @@ TEST_CASE("PPRC (adaptation = false) keeps theta_hat = theta_hat(0), PPARC and P
 
   Ppnarc pprc = make_ppnarc(c, "C4");
   const Trace t = simulate_fresh(c, pprc, 2.0);
-  REQUIRE(t.rows_written == t.data.rows());
+  REQUIRE_FALSE(t.diverged);
   bool constant = true;
   for (Eigen::Index k = 0; k < t.rows_written; ++k)
     constant = constant && (t.data.row(k).segment<4>(kTheta1).transpose().array() == theta0.array()).all();
   CHECK(constant);
   CHECK((pprc.estimates().theta().array() == theta0.array()).all());
   // Networks off as well: their outputs are exactly zero.
-  CHECK((t.data.col(kNetwork1).array() == 0).all());
-  CHECK((t.data.col(kNetwork2).array() == 0).all());
+  CHECK((t.written().col(kNetwork1).array() == 0).all());
+  CHECK((t.written().col(kNetwork2).array() == 0).all());
 
   // With adaptation on, θ̂ leaves θ̂(0).
   Ppnarc pparc = make_ppnarc(c, "C3");
@@ -432,7 +436,7 @@ TEST_CASE("PPRC (adaptation = false) keeps theta_hat = theta_hat(0), PPARC and P
   CHECK((ppnarc.estimates().network1().weights().array() !=
          std::get<PpnarcGains>(spec(c, "C1").gains).arc.network.initial_w1.array())
             .any());
-  CHECK((full.data.col(kNetwork1).array() != 0).any());
+  CHECK((full.written().col(kNetwork1).array() != 0).any());
 }
 
 TEST_CASE("ARC+ESO+NN held 5 mm off (an end stop, a stuck spool) stays finite: its observer sees the applied u") {
@@ -455,4 +459,35 @@ TEST_CASE("ARC+ESO+NN held 5 mm off (an end stop, a stuck spool) stays finite: i
   }
   INFO("steps with |u| > command_limit: ", saturated);
   CHECK(saturated > 5000);  // the premise: the command far beyond the valve for a good part of the 2 s
+}
+
+// ---- the batch runner ------------------------------------------------------------
+
+TEST_CASE("run_batch(): every run lands at its index, the same on 1 and 3 threads as run_scenario alone") {
+  std::vector<CaseConfig> scenarios;
+  for (double mass : {90.0, 100.0, 110.0, 120.0}) {
+    CaseConfig c = load("case2.toml");
+    c.simulation.duration_s = 1.0;
+    c.metrics.window_s = 0.5;
+    c.simulation.trace = false;
+    c.plant.mass_kg = mass;
+    scenarios.push_back(c);
+  }
+  std::vector<std::vector<const ControllerSpec*>> specs;
+  for (const CaseConfig& c : scenarios) specs.push_back({c.find("C1"), c.find("PID")});
+  const std::vector<BatchRunResult> one = run_batch(scenarios, specs, 1);
+  const std::vector<BatchRunResult> three = run_batch(scenarios, specs, 3);
+  REQUIRE(one.size() == 8);
+  for (std::size_t i = 0; i < one.size(); ++i) {
+    CAPTURE(i);
+    Trace trace;
+    StreamingMetrics metrics;
+    const RunMetrics alone = run_scenario(scenarios[i / 2], *specs[i / 2][i % 2], trace, metrics);
+    CHECK(one[i].metrics.max_abs_e == alone.max_abs_e);
+    CHECK(one[i].metrics.rms_e == alone.rms_e);
+    CHECK(three[i].metrics.max_abs_e == alone.max_abs_e);
+    CHECK(three[i].metrics.rms_u == alone.rms_u);
+    CHECK(trace.rows_written == 0);  // trace = false: metrics only
+  }
+  CHECK(one[0].metrics.max_abs_e != one[2].metrics.max_abs_e);  // the plants differ
 }

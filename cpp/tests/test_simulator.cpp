@@ -6,6 +6,7 @@
 #include <doctest/doctest.h>
 
 #include <cmath>
+#include <cstring>
 #include <limits>
 
 #include "test_support.hpp"
@@ -60,7 +61,8 @@ TEST_CASE("simulate(): sample times by multiplication, one row per sample, contr
   Trace trace;
   trace.allocate(sim.samples());
   OpenLoopCommand zero(0.0);
-  simulate(plant, held_state(p), TrajectoryParams{}, zero, sim, trace);
+  StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+  simulate(plant, held_state(p), TrajectoryParams{}, zero, sim, trace, metrics);
   CHECK(trace.rows_written == 1000);
   CHECK_FALSE(trace.diverged);
   for (Eigen::Index k = 0; k < trace.rows_written; ++k) {
@@ -71,10 +73,10 @@ TEST_CASE("simulate(): sample times by multiplication, one row per sample, contr
     }
   }
   // u = 0 on a balanced, leak-free cylinder: it stays put through the loop.
-  CHECK(trace.data.col(kPosition).cwiseAbs().maxCoeff() < 1e-12);
-  CHECK(trace.data.col(kCommand).cwiseAbs().maxCoeff() == 0.0);
+  CHECK(trace.written().col(kPosition).cwiseAbs().maxCoeff() < 1e-12);
+  CHECK(trace.written().col(kCommand).cwiseAbs().maxCoeff() == 0.0);
   RampCommand ramp;
-  simulate(plant, held_state(p), TrajectoryParams{}, ramp, sim, trace);
+  simulate(plant, held_state(p), TrajectoryParams{}, ramp, sim, trace, metrics);
   CHECK(ramp.resets() == 1);
   CHECK(trace.data(999, kCommand) == 1e-3 * 999);
 }
@@ -90,7 +92,8 @@ TEST_CASE("simulate(): input_delay_periods applies u_(k-d), and 0 before the fir
     Trace trace;
     trace.allocate(sim.samples());
     RampCommand ramp;
-    simulate(plant, held_state(p), TrajectoryParams{}, ramp, sim, trace);
+    StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+    simulate(plant, held_state(p), TrajectoryParams{}, ramp, sim, trace, metrics);
     REQUIRE(trace.rows_written == 50);
     for (Eigen::Index k = 0; k < 50; ++k) {
       CAPTURE(k);
@@ -112,9 +115,66 @@ TEST_CASE("simulate(): a non-finite command stops the run and is reported") {
   Trace trace;
   trace.allocate(sim.samples());
   RampCommand bad(/*nan_from=*/10);
-  simulate(plant, held_state(p), TrajectoryParams{}, bad, sim, trace);
+  StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+  simulate(plant, held_state(p), TrajectoryParams{}, bad, sim, trace, metrics);
   CHECK(trace.diverged);
   CHECK(trace.rows_written == 11);
   CHECK(trace.diverged_at_s == 10 * sim.controller_period_s);
   CHECK(std::isnan(trace.data(10, kCommand)));
+}
+
+TEST_CASE("simulate(): trace_every N keeps samples 0, N, 2N, … as the full trace has them, and the same metrics") {
+  const CylinderParams p = held_params();
+  const AsymmetricCylinder plant(p, Disturbances{});
+  SimulationParams sim;
+  sim.duration_s = 0.01;  // 100 samples
+  auto run = [&](int every, Trace& trace) {
+    trace.allocate(sim.samples(), every);
+    RampCommand ramp;
+    StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+    simulate(plant, held_state(p), TrajectoryParams{}, ramp, sim, trace, metrics);
+    return metrics.finish(trace.diverged);
+  };
+  Trace full, every7, none;
+  const RunMetrics m_full = run(1, full);
+  const RunMetrics m_7 = run(7, every7);
+  const RunMetrics m_none = run(0, none);
+  REQUIRE(full.rows_written == 100);
+  REQUIRE(every7.rows_written == 15);  // samples 0, 7, …, 98
+  for (Eigen::Index r = 0; r < every7.rows_written; ++r) {
+    CAPTURE(r);
+    // Bit for bit (the diagnostics' NaN cells too).
+    CHECK(std::memcmp(every7.data.row(r).data(), full.data.row(7 * r).data(), sizeof(double) * kTraceChannelCount) == 0);
+  }
+  CHECK(none.rows_written == 0);
+  CHECK(none.data.rows() == 0);
+  for (const RunMetrics* m : {&m_7, &m_none}) {
+    CHECK(m->max_abs_u == m_full.max_abs_u);
+    CHECK(m->rms_u == m_full.rms_u);
+    CHECK(m->max_abs_e == m_full.max_abs_e);
+    CHECK(m->samples == 100);
+  }
+  CHECK(m_full.max_abs_u == 1e-3 * 99);
+}
+
+TEST_CASE("simulate(): a diverging run keeps the sample at which it diverged, at any decimation") {
+  const CylinderParams p = held_params();
+  const AsymmetricCylinder plant(p, Disturbances{});
+  SimulationParams sim;
+  sim.duration_s = 0.01;
+  for (int every : {1, 4, 7}) {
+    CAPTURE(every);
+    Trace trace;
+    trace.allocate(sim.samples(), every);
+    RampCommand bad(/*nan_from=*/10);
+    StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+    simulate(plant, held_state(p), TrajectoryParams{}, bad, sim, trace, metrics);
+    REQUIRE(trace.diverged);
+    CHECK(trace.rows_written == 9 / every + 2);  // samples 0, every, … ≤ 9, then sample 10
+    CHECK(trace.data(trace.rows_written - 1, kTime) == 10 * sim.controller_period_s);
+    CHECK(std::isnan(trace.data(trace.rows_written - 1, kCommand)));
+    const RunMetrics m = metrics.finish(true);
+    CHECK(m.samples == 11);
+    CHECK(m.max_abs_u == 1e-3 * 9);  // the NaN command is left out
+  }
 }

@@ -9,6 +9,7 @@
 #include <random>
 
 #include "ehservo/control/discontinuous_projection.hpp"
+#include "ehservo/sim/run_metrics.hpp"
 
 // |a − b| ≤ tol, printing both values on failure.
 #define CHECK_NEAR(a, b, tol)                                             \
@@ -53,6 +54,17 @@ inline ehservo::ParameterBox table2_box() {
   b.min << 1.3, 1.7e6, 1e-5, 0.12;
   b.max << 1.7, 2.5e6, 1.8e-5, 0.28;
   return b;
+}
+
+// Metrics of a run of `samples` samples, over a window of all of them.
+inline ehservo::StreamingMetrics whole_run_metrics(Eigen::Index samples, double period_s) {
+  ehservo::MetricsWindow w;
+  w.samples = samples;
+  w.window_samples = samples;
+  w.period_s = period_s;
+  ehservo::StreamingMetrics m;
+  m.prepare(w);
+  return m;
 }
 
 }  // namespace ehservo_test

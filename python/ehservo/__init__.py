@@ -17,6 +17,7 @@ from ehservo._core import (
     make_controller,
     reference_at,
     reference_samples,
+    trace_refusal,
 )
 from ehservo.scenarios import case_path, load_case, load_case_text, simulate
 
@@ -37,4 +38,5 @@ __all__ = [
     "reference_at",
     "reference_samples",
     "simulate",
+    "trace_refusal",
 ]

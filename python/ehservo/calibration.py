@@ -40,7 +40,6 @@ from typing import Any, Callable, Optional, Sequence, TextIO
 import numpy as np
 
 from ehservo import _core
-from ehservo.metrics import tracking_metrics
 from ehservo.paper import PUBLISHED, comparison
 from ehservo.report import format_ratio
 from ehservo.scenarios import case_path, load_case, toml_literal
@@ -134,7 +133,7 @@ def row_metrics(case: int, key: str, values: dict[str, float], reading: str,
     ov = overrides(case, key, values, reading)
     ov.update(extra or {})
     config = load_case(case, ov)
-    return tracking_metrics(_core.simulate(config, key), config)
+    return _core.simulate(config, key, trace=False).metrics
 
 
 def ratio(ours: Optional[float], paper: float, diverged: bool) -> float:
@@ -414,7 +413,7 @@ def shipped_rows() -> list[dict]:
     metrics = []
     for row in PUBLISHED:
         config = load_case(case_path(row.case))
-        metrics.append(tracking_metrics(_core.simulate(config, row.key), config))
+        metrics.append(_core.simulate(config, row.key, trace=False).metrics)
     return comparison(PUBLISHED, metrics)
 
 

@@ -1,7 +1,10 @@
 """The ``ehservo`` command line: reproduce the paper's cases, or simulate any scenario.
 
     ehservo reproduce --case {1,2,3,all} --out DIR
-    ehservo simulate CONFIG.toml [--controller KEY ...] [--set key=value ...] --out DIR
+    ehservo simulate CONFIG.toml [--controller KEY ...] [--set key=value ...] [--trace-every N | --no-trace] --out DIR
+    ehservo study --out DIR [--plants N] [--workers K | --scheduler ADDRESS]
+    ehservo montecarlo SCENARIO --samples N [--seed S] [--vary ...] [--controller KEY ...] --out DIR
+    ehservo tune SCENARIO --controller KEY --period S [--delay D] --trials N [--storage sqlite:///F.db] --out DIR
 
 Every input is checked before anything runs. Outputs are written into a
 staging directory inside DIR and moved into place only when all of them are
@@ -14,6 +17,7 @@ running.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -30,7 +34,7 @@ import numpy as np
 
 import ehservo
 from ehservo import figures, paper, report
-from ehservo.metrics import METRIC_KEYS, tracking_metrics
+from ehservo.metrics import METRIC_KEYS
 from ehservo.scenarios import CASES, toml_literal
 
 try:  # Python >= 3.11
@@ -151,43 +155,48 @@ def _json_override(value):
     return value
 
 
-def controller_record(result, config) -> dict:
-    """caseN.json's entry of one controller: its label, then the metrics."""
-    metrics = tracking_metrics(result, config)
+def controller_record(result) -> dict:
+    """caseN.json's entry of one controller: its label, then the metrics (computed as the run went)."""
     record = {"label": result.label}
-    record.update({k: _json_value(metrics[k]) for k in METRIC_KEYS})
+    record.update({k: _json_value(result.metrics[k]) for k in METRIC_KEYS})
     return record
 
 
+CSV_CHUNK_ROWS = 4096
+
+
 def write_traces_csv(path: Path, job: Job, results: dict) -> int:
-    """Decimated traces: t, x1d once, then per controller x1, e, u, rho. Returns the stride."""
-    longest = max((np.asarray(r.trace) for r in results.values()), key=len)
+    """Traces at most MAX_CSV_ROWS rows long: t, x1d once, then per controller x1, e, u, rho. Written chunk by
+    chunk, so no table of the whole file is built in memory. Returns the controller samples per CSV row."""
+    traces = {key: np.asarray(r.trace) for key, r in results.items()}
+    longest = max(traces.values(), key=len)
+    every = max(int(r.trace_every) for r in results.values())
     rows = longest.shape[0]
     stride = max(1, math.ceil(rows / MAX_CSV_ROWS))
-    idx = np.arange(0, rows, stride)
-    columns = [figures.channel(longest, "t_s")[idx], figures.channel(longest, "x1d_m")[idx]]
-    names = ["t_s", "x1d_m"]
-    for key, r in results.items():
-        tr = np.asarray(r.trace)
-        for channel, suffix in CSV_CHANNELS:
-            col = np.full(idx.size, np.nan)
-            have = idx < tr.shape[0]
-            col[have] = figures.channel(tr, channel)[idx[have]]
-            columns.append(col)
-            names.append(f"{key}_{suffix}")
+    names = ["t_s", "x1d_m"] + [f"{key}_{suffix}" for key in traces for _, suffix in CSV_CHANNELS]
     period = float(job.config.controller_period_s)
+    samples = stride * every
     header = [
         f"ehservo traces of {job.config.name} ({job.config.source})",
-        f"decimated: one row per {stride} controller sample{'s' if stride > 1 else ''} "
-        f"(h = {period:g} s, so a row every {stride * period:g} s); rows are picked, not averaged",
+        f"decimated: one row per {samples} controller sample{'s' if samples > 1 else ''} "
+        f"(h = {period:g} s, so a row every {samples * period:g} s); rows are picked, not averaged",
         "x1d_m desired position (m); per controller: x1_m position, e_m = x1 - x1d true error (m), "
         "u command, rho_m funnel (m; nan without a funnel); nan after a diverged run ends",
     ]
     with open(path, "w", encoding="utf-8", newline="\n") as f:
         f.write("".join(f"# {line}\n" for line in header))
         f.write(",".join(names) + "\n")
-        np.savetxt(f, np.column_stack(columns), delimiter=",", fmt="%.8g")
-    return stride
+        for start in range(0, rows, stride * CSV_CHUNK_ROWS):
+            idx = np.arange(start, min(rows, start + stride * CSV_CHUNK_ROWS), stride)
+            columns = [figures.channel(longest, "t_s")[idx], figures.channel(longest, "x1d_m")[idx]]
+            for tr in traces.values():
+                have = idx < tr.shape[0]
+                for channel, _ in CSV_CHANNELS:
+                    col = np.full(idx.size, np.nan)
+                    col[have] = figures.channel(tr, channel)[idx[have]]
+                    columns.append(col)
+            np.savetxt(f, np.column_stack(columns), delimiter=",", fmt="%.8g")
+    return samples
 
 
 def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
@@ -205,7 +214,7 @@ def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
     for key, label in zip(job.keys, labels):
         result = ehservo.simulate(config, key)
         results[key] = result
-        records[key] = controller_record(result, config)
+        records[key] = controller_record(result)
         out.write(report.table_row(key, label, records[key], job.keys, labels) + "\n")
         out.flush()
 
@@ -218,20 +227,27 @@ def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
     with open(staging / json_name, "w", encoding="utf-8") as f:
         json.dump(document, f, indent=2, allow_nan=False)
         f.write("\n")
-    stride = write_traces_csv(staging / csv_name, job, results)
-    out.write("  drawing figures ...")
-    out.flush()
-    started = time.perf_counter()
-    pngs = figures.write_case_figures(config, results, staging, job.stem, job.title)
-    out.write(f" {len(pngs)} in {time.perf_counter() - started:.1f} s\n")
-    out.flush()
     notes = []
+    data_files, pngs = [json_name], []
+    if any(r.trace_every for r in results.values()):
+        stride = write_traces_csv(staging / csv_name, job, results)
+        data_files.append(csv_name)
+        out.write("  drawing figures ...")
+        out.flush()
+        started = time.perf_counter()
+        pngs = figures.write_case_figures(config, results, staging, job.stem, job.title)
+        out.write(f" {len(pngs)} in {time.perf_counter() - started:.1f} s\n")
+        out.flush()
+    else:
+        notes.append("No trace kept (simulation.trace = false): the metrics come from every sample, as always; "
+                     "there is no trace CSV and no figure.")
     diverged = [k for k, r in results.items() if r.diverged]
     for k in diverged:
         notes.append(f"{k} diverged at t = {results[k].diverged_at_s:g} s; its metrics use the rows before.")
     if job.overrides:
         notes.append("Overrides: " + ", ".join(f"`{k} = {toml_literal(v)}`" for k, v in job.overrides.items()))
-    notes.append(f"Trace CSV: one row per {stride} controller sample{'s' if stride > 1 else ''}.")
+    if len(data_files) > 1:
+        notes.append(f"Trace CSV: one row per {stride} controller sample{'s' if stride > 1 else ''}.")
     published = []
     if job.case is not None:
         rows = [r for r in paper.published_rows(job.case) if r.key in records]
@@ -242,24 +258,15 @@ def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
                       f"{report.format_value(r['paper_rms_e'])} ({report.format_ratio(r['rms_ratio'])})\n")
     return report.Section(title=job.title, controllers=records, description=config.description,
                           source=str(config.source), notes=notes, figures=[p.name for p in pngs],
-                          data_files=[json_name, csv_name], published=published)
+                          data_files=data_files, published=published)
 
 
 def run_jobs(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO) -> list[Path]:
     """Runs the jobs into a staging directory, then moves every file into out_dir."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".ehservo-staging-", dir=out_dir))
-    try:
+    with _staged(out_dir) as (staging, written):
         sections = [run_job(job, staging, out) for job in jobs]
         report.write_summary(staging, sections, name=summary_name)
-        written = []
-        for f in sorted(staging.iterdir()):
-            target = out_dir / f.name
-            os.replace(f, target)
-            written.append(target)
-        return written
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+    return written
 
 
 # -- commands ------------------------------------------------------------------
@@ -295,6 +302,17 @@ def _variant_overrides(variant, scenario: str, known: Optional[Sequence[str]] = 
     return overrides
 
 
+def trace_overrides(args) -> dict:
+    """--trace-every N / --no-trace as overrides of the scenario's [simulation] table."""
+    if args.no_trace:
+        return {"simulation.trace": False}
+    if args.trace_every is not None:
+        if args.trace_every < 1:
+            raise UsageError(f"--trace-every {args.trace_every}: must be at least 1 (--no-trace keeps no trace)")
+        return {"simulation.trace": True, "simulation.trace_every": args.trace_every}
+    return {}
+
+
 def cmd_reproduce(args, out: TextIO) -> int:
     out_dir = _check_out_dir(args.out)
     variant = _variant(args.variant)
@@ -303,6 +321,7 @@ def cmd_reproduce(args, out: TextIO) -> int:
     for n in cases:
         config = _load(n)
         overrides = _variant_overrides(variant, config.name, [f"case{c}" for c in CASES])
+        overrides.update(trace_overrides(args))
         if overrides:
             config = _load(n, overrides)
         title = f"Case {n}" + (f", variant {variant.name}" if variant else "")
@@ -321,7 +340,8 @@ def cmd_simulate(args, out: TextIO) -> int:
     if not path.is_file():
         raise UsageError(f"scenario path is not a file: {args.config}")
     overrides = _variant_overrides(variant, _load(path).name)
-    overrides.update(set_overrides)  # --set last: it wins over the variant
+    overrides.update(set_overrides)  # --set wins over the variant
+    overrides.update(trace_overrides(args))  # and the trace options over both
     config = _load(path, overrides)
     keys = _check_controllers(config, args.controller)
     stem = _safe_stem(config.name)
@@ -331,10 +351,18 @@ def cmd_simulate(args, out: TextIO) -> int:
 
 def cmd_study(args, out: TextIO) -> int:
     from ehservo import study
+    from ehservo.cluster import ClusterError, dask_client
 
     out_dir = _check_out_dir(args.out)
+    if args.plants < 1:
+        raise UsageError(f"--plants must be >= 1, got {args.plants}")
+    workers = _cluster_options(args.workers)
     started = time.perf_counter()
-    study.run_all(out_dir, out)
+    try:
+        with dask_client(workers, args.scheduler) as client:
+            study.run_all(out_dir, out, client, args.plants)
+    except ClusterError as exc:
+        raise UsageError(str(exc)) from None
     out.write(f"wrote {out_dir / 'study.md'} and study.json in {time.perf_counter() - started:.1f} s\n")
     return 0
 
@@ -372,6 +400,179 @@ def cmd_calibrate(args, out: TextIO) -> int:
     return 0
 
 
+def _shown(path: Path) -> str:
+    """A shipped scenario as firmware_config/…, wherever the package is installed; any other file as given."""
+    from ehservo.scenarios import config_root
+
+    try:
+        return str(Path("firmware_config") / Path(path).resolve().relative_to(config_root().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def _scenario_file(text: str) -> Path:
+    """SCENARIO: a case number of the paper (1, 2, 3) or a scenario file."""
+    path = ehservo.case_path(int(text)) if text in {str(c) for c in CASES} else Path(text)
+    if not path.is_file():
+        raise UsageError(f"scenario file not found: {text}" if not path.exists() else f"not a file: {text}")
+    return path
+
+
+def _cluster_options(workers: Optional[int]) -> int:
+    workers = 2 if workers is None else workers
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    return workers
+
+
+def _plant_set(args, path: Path, overrides: dict):
+    """The Monte Carlo set of --vary, --margin and --seed on the scenario, checked before any run."""
+    from ehservo.robustness.plants import DEFAULT_VARY, MonteCarloError, PlantSet, check_plant_set
+
+    vary = tuple(v.strip() for v in args.vary.split(",") if v.strip()) if args.vary is not None else DEFAULT_VARY
+    if args.vary is not None and not vary:
+        raise UsageError("--vary: names no quantity")
+    plants = PlantSet.of_scenario(path, overrides, vary=vary, margin=args.margin, seed=args.seed)
+    try:
+        return plants, check_plant_set(plants)
+    except MonteCarloError as exc:
+        raise UsageError(str(exc)) from None
+
+
+@contextlib.contextmanager
+def _staged(out_dir: Path):
+    """Yields (staging, written): a staging directory inside out_dir, whose files move into out_dir only if the
+    block completes, and the list that then holds the moved files. A failure leaves out_dir as it was."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".ehservo-staging-", dir=out_dir))
+    written: list[Path] = []
+    try:
+        yield staging, written
+        for f in sorted(staging.iterdir()):
+            target = out_dir / f.name
+            os.replace(f, target)
+            written.append(target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def cmd_montecarlo(args, out: TextIO) -> int:
+    from ehservo.cluster import ClusterError, dask_client
+    from ehservo.robustness import report as mc_report
+    from ehservo.robustness.runner import run_plants
+
+    if args.samples < 1:
+        raise UsageError(f"--samples must be >= 1, got {args.samples}")
+    if args.threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    workers = _cluster_options(args.workers)
+    path = _scenario_file(args.scenario)
+    out_dir = _check_out_dir(args.out)
+    plants, base = _plant_set(args, path, parse_set(args.set))
+    keys = _check_controllers(base, args.controller)
+    where = args.scheduler or f"a LocalCluster of {workers} workers"
+    out.write(f"{args.samples} plants × {len(keys)} controllers ({', '.join(keys)}) of {path}, drawn: "
+              f"{', '.join(plants.vary)} (margin {plants.margin:g}, seed {plants.seed}), on {where}\n")
+    out.flush()
+    started = time.perf_counter()
+    try:
+        with dask_client(workers, args.scheduler) as client:
+            rows = run_plants(client, plants, args.samples, keys, threads=args.threads, progress=sys.stderr)
+    except ClusterError as exc:
+        raise UsageError(str(exc)) from None
+    elapsed = time.perf_counter() - started
+    stats = mc_report.statistics(rows, keys)
+    out.write("\n".join(mc_report.statistics_table(stats)) + "\n")
+    with _staged(out_dir) as (staging, written):
+        mc_report.write_parquet(staging / "runs.parquet", rows)
+        title = f"Monte Carlo: {base.name}, {args.samples} plants"
+        pngs = [mc_report.distribution_figure(rows, keys, staging / "max_error.png", title).name]
+        pngs += [mc_report.worst_figure(rows, k, staging / f"worst_{k}.png", title).name for k in keys]
+        setup = [f"scenario `{_shown(path)}`" + (f", overrides {', '.join(f'`{k} = {toml_literal(v)}`' for k, v in plants.overrides)}"
+                                        if plants.overrides else ""),
+                 f"{args.samples} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, margin "
+                 f"{plants.margin:g} (distributions: `ehservo.robustness.plants`)",
+                 f"{len(rows)} runs in {elapsed:.1f} s on {where} ({len(rows) / elapsed:.0f} runs/s)",
+                 "every run: `runs.parquet`, one row per (sample, controller)"]
+        (staging / "summary.md").write_text(mc_report.summary_markdown(title, setup, stats, pngs), encoding="utf-8")
+    out.write(f"wrote {len(written)} files to {out_dir} in {time.perf_counter() - started:.1f} s\n")
+    return 0
+
+
+def cmd_tune(args, out: TextIO) -> int:
+    import dataclasses
+
+    from ehservo.cluster import ClusterError, dask_client
+    from ehservo.robustness import tuning
+    from ehservo.scenarios import loop_overrides, toml_document
+
+    for flag, value in (("--trials", args.trials), ("--plants", args.plants)):
+        if value < 1:
+            raise UsageError(f"{flag} must be >= 1, got {value}")
+    if not args.period > 0:
+        raise UsageError(f"--period must be > 0 s, got {args.period}")
+    if args.delay < 0:
+        raise UsageError(f"--delay must be >= 0 periods, got {args.delay}")
+    if not 0 <= args.max_saturated <= 1:
+        raise UsageError(f"--max-saturated must lie in [0, 1], got {args.max_saturated}")
+    if args.storage is not None and not args.storage.startswith("sqlite:///"):
+        raise UsageError(f"--storage {args.storage}: expected sqlite:///FILE.db")
+    workers = _cluster_options(args.workers)
+    path = _scenario_file(args.scenario)
+    out_dir = _check_out_dir(args.out)
+    file_overrides = parse_set(args.set)
+    try:
+        base = _load(path, file_overrides)
+        loop = loop_overrides(base, args.period, args.delay)
+        _load(path, {**file_overrides, **loop})
+    except ehservo.ConfigError as exc:
+        raise UsageError(f"--period {args.period:g} --delay {args.delay}: {exc}") from None
+    plants, base = _plant_set(args, path, {**file_overrides, **loop})
+    key = _check_controllers(base, [args.controller])[0]
+    try:
+        tuning.search_space(base.to_dict()["controllers"][key], args.period)
+    except tuning.TuningError as exc:
+        raise UsageError(f"--controller {key}: {exc}") from None
+    where = args.scheduler or f"a LocalCluster of {workers} workers"
+    out.write(f"tuning {key} ({base.label(key)}) of {path} at {args.period:g} s with {args.delay} period(s) of "
+              f"delay: {args.trials} trials of {args.plants} plants (seed {plants.seed}), on {where}\n")
+    out.flush()
+    started = time.perf_counter()
+
+    def progress(number: int, value: float, best: float) -> None:
+        out.write(f"  trial {number}: {value:.4g} (best {best:.4g}), {time.perf_counter() - started:.0f} s\n")
+        out.flush()
+
+    try:
+        with dask_client(workers, args.scheduler) as client:
+            result = tuning.tune(client, plants, args.plants, key, args.trials, args.seed,
+                                 max_saturated_share=args.max_saturated, storage=args.storage,
+                                 study_name=args.study_name, progress=progress)
+    except ClusterError as exc:
+        raise UsageError(str(exc)) from None
+    tuned = ehservo.load_case_text(plants.text, plants.name, {**dict(plants.overrides), **result.overrides})
+    header = (f"{base.name} with {key}'s gains tuned by `ehservo tune` (ehservo {ehservo.__version__}): "
+              f"{args.trials} trials, {args.plants} plants of seed {plants.seed}, margin {plants.margin:g}, "
+              f"drawn {', '.join(plants.vary)}; period {args.period:g} s, delay {args.delay}. Objective "
+              f"{result.start_value:.4g} with the file's gains, {result.best_value:.4g} tuned.\n"
+              f"Source: {_shown(path)}"
+              + ("".join(f"\nOverride: {k} = {toml_literal(v)}" for k, v in file_overrides.items())))
+    with _staged(out_dir) as (staging, written):
+        (staging / "tuned.toml").write_text(toml_document(tuned.to_dict(), header), encoding="utf-8")
+        tuning.write_trials_csv(staging / "trials.csv", result)
+        tuning.write_plots(staging, result)
+        setup = [f"scenario `{_shown(path)}`, controller {key} ({base.label(key)}), period {args.period:g} s, delay "
+                 f"{args.delay}", f"{args.plants} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, "
+                 f"margin {plants.margin:g}", f"{len(result.trials)} trials (TPE, seed {args.seed}) in "
+                 f"{time.perf_counter() - started:.0f} s on {where}",
+                 "`tuned.toml`: the scenario with the tuned gains; `trials.csv`: every trial"]
+        (staging / "summary.md").write_text(tuning.summary_markdown(f"Tuning {key} of {base.name}", setup, result),
+                                            encoding="utf-8")
+    out.write(f"objective {result.start_value:.4g} with the file's gains, {result.best_value:.4g} tuned; wrote "
+              f"{', '.join(p.name for p in written)} to {out_dir}\n")
+    return 0
+
+
 def cmd_rig(args, out: TextIO) -> int:
     from ehservo import rig
 
@@ -383,11 +584,40 @@ def cmd_rig(args, out: TextIO) -> int:
 
 
 def _execute(jobs: Sequence[Job], out_dir: Path, summary_name: str, out: TextIO) -> int:
+    for job in jobs:  # a job's traces are all held until its figures are drawn
+        why = ehservo.trace_refusal(job.config, len(job.keys))
+        if why:
+            raise UsageError(f"{job.config.source}: {why}")
     started = time.perf_counter()
     written = run_jobs(jobs, out_dir, summary_name, out)
     out.write(f"\nwrote {len(written)} files to {out_dir} in {time.perf_counter() - started:.1f} s\n")
     out.flush()
     return 0
+
+
+def _trace_options(parser: argparse.ArgumentParser) -> None:
+    trace = parser.add_mutually_exclusive_group()
+    trace.add_argument("--trace-every", type=int, metavar="N", help="keep one trace row per N controller samples "
+                       "(simulation.trace_every); figures and the CSV say so; the metrics always use every sample")
+    trace.add_argument("--no-trace", action="store_true", help="keep no trace (simulation.trace = false): metrics "
+                       "only, no CSV and no figure; memory then does not grow with the duration")
+
+
+def _cluster_arguments(parser: argparse.ArgumentParser) -> None:
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, help="LocalCluster worker processes (default 2)")
+    where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786")
+
+
+def _plant_set_arguments(parser: argparse.ArgumentParser, seed_help: str) -> None:
+    """--seed, --vary, --margin and --set: the Monte Carlo set of plants (ehservo.robustness.plants)."""
+    parser.add_argument("--seed", type=int, default=1, help=seed_help)
+    parser.add_argument("--vary", metavar="NAMES", help="comma-separated quantities to draw (default: friction, "
+                        "bulk_modulus, leakage, valve_gain, spool, noise, disturbance; also mass, period, delay)")
+    parser.add_argument("--margin", type=float, default=0.1, help="widen every interval by this share of its width "
+                        "on each side (default 0.1)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a scenario value first (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -407,6 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     rep.add_argument("--variant", metavar="FILE", help="apply a named variant on top of each case, e.g. "
                      "firmware_config/cases/variants/first_profile.toml (see ehservo.variants)")
+    _trace_options(rep)
     rep.set_defaults(func=cmd_reproduce)
 
     sim = sub.add_parser("simulate", help="run any scenario file",
@@ -420,12 +651,17 @@ def build_parser() -> argparse.ArgumentParser:
                      "(TOML value syntax; repeatable)")
     sim.add_argument("--variant", metavar="FILE", help="apply a named variant first (--set wins over it)")
     sim.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    _trace_options(sim)
     sim.set_defaults(func=cmd_simulate)
 
-    stu = sub.add_parser("study", help="the studies beyond the paper (funnel, networks, θ̂(0), period margin)",
+    stu = sub.add_parser("study", help="the studies beyond the paper (funnel, networks, θ̂(0), period margin, "
+                         "robustness over many plants)",
                          description="Writes DIR/study.json and DIR/study.md: the funnel-violation share of both "
                          "error transformations, what the networks add over PPARC, the effect of projecting "
                          "θ̂(0), and the largest clean controller period of every controller.")
+    stu.add_argument("--plants", type=int, default=1000, metavar="N",
+                     help="plants of the robustness study (default 1000)")
+    _cluster_arguments(stu)
     stu.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     stu.set_defaults(func=cmd_study)
 
@@ -439,10 +675,43 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--generations", type=int, default=25, help="differential evolution generations (default 25)")
     cal.add_argument("--population", type=int, default=6,
                      help="members per generation per dimension (default 6: 30 members, the 4 fitted choices and PPRC's θ̂)")
-    where = cal.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, help="LocalCluster worker processes (default 2)")
-    where.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786")
+    _cluster_arguments(cal)
     cal.set_defaults(func=cmd_calibrate)
+
+    mc = sub.add_parser("montecarlo", help="every controller on many plants drawn from the uncertainty box, on Dask",
+                        description="Draws N plants (θ's physical parameters over Table 2's box and a margin beyond, "
+                        "spool bandwidth, sensor noise, disturbances; see ehservo.robustness.plants), runs every "
+                        "controller named on each in C++ batches on Dask, and writes DIR/runs.parquet (one row per "
+                        "sample and controller), DIR/summary.md and DIR/max_error.png, DIR/worst_<KEY>.png.")
+    mc.add_argument("scenario", metavar="SCENARIO", help="a case number (1, 2, 3) or a scenario file")
+    mc.add_argument("--samples", type=int, required=True, metavar="N", help="plants to draw")
+    _plant_set_arguments(mc, "sample i depends on (seed, i) alone (default 1)")
+    mc.add_argument("--controller", action="append", metavar="KEY", help="controller to run (repeatable; default: all)")
+    mc.add_argument("--threads", type=int, default=1, help="threads of the C++ batch runner per Dask task (default 1)")
+    _cluster_arguments(mc)
+    mc.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    mc.set_defaults(func=cmd_montecarlo)
+
+    tu = sub.add_parser("tune", help="a controller's gains by Optuna over a fixed Monte Carlo set of plants",
+                        description="Searches one controller's gains (TPE, seeded; ranges in "
+                        "ehservo.robustness.tuning) for the least 95th-percentile max |e| over a fixed set of "
+                        "plants at the period and delay given, trials on Dask; writes DIR/tuned.toml (the scenario "
+                        "with the tuned gains), DIR/trials.csv, DIR/history.png, DIR/importance.png, DIR/summary.md.")
+    tu.add_argument("scenario", metavar="SCENARIO", help="a case number (1, 2, 3) or a scenario file")
+    tu.add_argument("--controller", required=True, metavar="KEY", help="the controller to tune, e.g. C1 or PID")
+    tu.add_argument("--period", type=float, required=True, metavar="S", help="controller period, e.g. 1e-3")
+    tu.add_argument("--delay", type=int, default=0, metavar="PERIODS", help="input delay in periods (default 0)")
+    tu.add_argument("--trials", type=int, required=True, metavar="N", help="trials (a resumed study counts its own)")
+    tu.add_argument("--plants", type=int, default=64, metavar="N", help="plants of the fixed set (default 64)")
+    _plant_set_arguments(tu, "seed of the sampler and of the plants (default 1)")
+    tu.add_argument("--max-saturated", type=float, default=0.01, metavar="SHARE",
+                    help="share of samples |u| may spend at the valve's rated input before a run is penalised "
+                    "(default 0.01)")
+    tu.add_argument("--storage", metavar="URL", help="Optuna storage to resume from, e.g. sqlite:///study.db")
+    tu.add_argument("--study-name", metavar="NAME", help="the study's name in the storage (default: scenario-KEY)")
+    _cluster_arguments(tu)
+    tu.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    tu.set_defaults(func=cmd_tune)
 
     rg = sub.add_parser("rig", help="the simulated test rig on a CAN bus (valve, position sensor, two pressure "
                         "transducers and the cylinder), in lock-step with the controller's SYNC",

@@ -33,6 +33,8 @@ def dask_client(workers: Optional[int] = None, scheduler: Optional[str] = None,
         return
     if workers is None or workers < 1:
         raise ClusterError(f"workers must be >= 1, got {workers}")
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+    # The scheduler's HTTP server on a free port: two clusters on one machine (a test beside a tuning run)
+    # must not meet at 8787.
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         yield client

@@ -27,7 +27,6 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ehservo import _core
-from ehservo.metrics import rho_inf_of
 
 DPI = 120
 _CH = {name: i for i, name in enumerate(_core.TRACE_CHANNELS)}
@@ -69,7 +68,7 @@ def _peak(x: np.ndarray) -> float:
     return float(np.max(np.abs(x))) if x.size else 0.0
 
 
-def _new_figure(rows: int = 1, cols: int = 1, height: float = 3.6, width: float = 7.5, **kw):
+def new_figure(rows: int = 1, cols: int = 1, height: float = 3.6, width: float = 7.5, **kw):
     fig = Figure(figsize=(width, height * rows), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, squeeze=False, **kw)
@@ -82,9 +81,38 @@ def _finish(ax, xlabel: Optional[str] = "time (s)") -> None:
     ax.grid(True, linewidth=0.4, alpha=0.6)
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     return path
+
+
+# A line longer than this is drawn as the minimum and maximum of each of DRAWN_BUCKETS stretches of it, in
+# time order: at least one stretch per pixel column of a figure (7.5 in at DPI = 900 px), so the same picture,
+# in bounded memory. Agg's memory grows with the ink a line lays down: an hour of Case 2's reference at
+# 100 Hz, 360,000 points, took 65 MB to draw as 8,000 points and 31 MB as 2,000.
+MAX_DRAWN_POINTS = 200_000
+DRAWN_BUCKETS = 1_000
+
+
+def _envelope(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x, y, or their per-bucket min/max envelope when longer than MAX_DRAWN_POINTS."""
+    n = min(x.size, y.size)
+    if n <= MAX_DRAWN_POINTS:
+        return x, y
+    edges = np.linspace(0, n, DRAWN_BUCKETS + 1).astype(int)
+    keep = np.empty(2 * DRAWN_BUCKETS, dtype=int)
+    with np.errstate(invalid="ignore"):
+        for b in range(DRAWN_BUCKETS):
+            part = y[edges[b]:edges[b + 1]]
+            lo, hi = (np.nanargmin(part), np.nanargmax(part)) if np.isfinite(part).any() else (0, 0)
+            keep[2 * b], keep[2 * b + 1] = edges[b] + min(lo, hi), edges[b] + max(lo, hi)
+    return x[keep], y[keep]
+
+
+def _plot(ax, x: np.ndarray, y: np.ndarray, *args, **kwargs):
+    """ax.plot of a trace channel, through _envelope."""
+    return ax.plot(*_envelope(np.asarray(x), np.asarray(y)), *args, **kwargs)
+
 
 
 class CaseFigures:
@@ -107,6 +135,11 @@ class CaseFigures:
         self.window_s = float(config.metrics_window_s)
         self.duration_s = float(config.duration_s)
         self.settings = config.to_dict()
+        # Every trace row is drawn; a decimated trace says so in each title.
+        every = max(int(getattr(r, "trace_every", 1)) for r in self.results.values())
+        h = float(config.controller_period_s)
+        self.caption = (f" (trace: one sample in {every}, every {every * h:g} s; metrics from every sample)"
+                        if every > 1 else "")
 
     # -- helpers -------------------------------------------------------------
     def _trace(self, key: str) -> np.ndarray:
@@ -133,7 +166,7 @@ class CaseFigures:
         lines = {}
         for k in self._draw_order():
             tr = self._trace(k)
-            (lines[k],) = ax.plot(channel(tr, x_name), scale * channel(tr, y_name), color=self.colors[k],
+            (lines[k],) = _plot(ax, channel(tr, x_name), scale * channel(tr, y_name), color=self.colors[k],
                                   linewidth=1.3 if k == self.primary else 0.9, label=self._label(k))
         return lines
 
@@ -146,27 +179,31 @@ class CaseFigures:
     # -- figures -------------------------------------------------------------
     def tracking(self, path: Path) -> Path:
         ref = self._reference()
-        fig, axes = _new_figure()
+        fig, axes = new_figure()
         ax = axes[0, 0]
-        (desired,) = ax.plot(channel(ref, "t_s"), 1e3 * channel(ref, "x1d_m"), label=r"$x_{1d}$ (desired)",
+        (desired,) = _plot(ax, channel(ref, "t_s"), 1e3 * channel(ref, "x1d_m"), label=r"$x_{1d}$ (desired)",
                              zorder=5, **_REFERENCE_STYLE)
         lines = self._plot_controllers(ax, "t_s", "x1_m", 1e3)
         ax.set_ylabel(r"position $x_1$ (mm)")
-        fig.suptitle(f"{self.title}: position tracking")
+        fig.suptitle(f"{self.title}: position tracking" + self.caption)
         ax.set_xlim(0, self.duration_s)
         self._legend(ax, [desired], lines)
         _finish(ax)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
     def _diverged(self, key: str) -> bool:
         return bool(getattr(self.results[key], "diverged", False))
 
-    def _window_of(self, t: np.ndarray) -> np.ndarray:
+    def _end_of(self, key: str) -> float:
+        """When the run of `key` ended: the end of its last sample (a diverged run's at its divergence)."""
+        if self._diverged(key):
+            return float(self.results[key].diverged_at_s) + float(self.config.controller_period_s)
+        return self.duration_s
+
+    def _window_of(self, key: str, t: np.ndarray) -> np.ndarray:
         """The metrics window of one run: its last window_s (a diverged run's last before it stopped)."""
-        if t.size == 0:
-            return np.zeros(0, dtype=bool)
         h = float(self.config.controller_period_s)
-        return t >= t[-1] + h - self.window_s - 0.5 * h
+        return t >= self._end_of(key) - self.window_s - 0.5 * h
 
     def error(self, path: Path) -> Path:
         """Whole run with the funnel; below, one row per controller over its metrics window.
@@ -185,14 +222,14 @@ class CaseFigures:
         has_funnel = _defined(rho)
         first = []
         if has_funnel:
-            first += whole.plot(t_p, 1e3 * rho, label=f"$\\pm\\rho(t)$ of {self._primary_label()}",
+            first += _plot(whole, t_p, 1e3 * rho, label=f"$\\pm\\rho(t)$ of {self._primary_label()}",
                                 **_FUNNEL_STYLE)
-            whole.plot(t_p, -1e3 * rho, **_FUNNEL_STYLE)
+            _plot(whole, t_p, -1e3 * rho, **_FUNNEL_STYLE)
         lines = self._plot_controllers(whole, "t_s", "e_m", 1e3)
         self._legend(whole, first, lines)
         whole.set_xlim(0, self.duration_s)
         whole.set_ylabel("$e$ (mm)")
-        fig.suptitle(f"{self.title}: tracking error $e = x_1 - x_{{1d}}$")
+        fig.suptitle(f"{self.title}: tracking error $e = x_1 - x_{{1d}}$" + self.caption)
         # keep a diverged run from flattening everything else
         bounded = [1.15 * _peak(rho)] + [_peak(channel(self._trace(k), "e_m")) for k in self.keys
                                           if not self._diverged(k)]
@@ -202,7 +239,7 @@ class CaseFigures:
         _finish(whole)
 
         any_diverged = any(self._diverged(k) for k in self.keys)
-        rho_inf = rho_inf_of(self.config)
+        rho_inf = self.config.settle_bound_m
         funnel_of = f"$\\pm\\rho$ of {self._primary_label()}"
         top = None
         for row, k in enumerate(self.keys):
@@ -210,7 +247,7 @@ class CaseFigures:
             top = top or ax
             tr = self._trace(k)
             t = channel(tr, "t_s")
-            sel = self._window_of(t)
+            sel = self._window_of(k, t)
             e = 1e6 * channel(tr, "e_m")[sel]
             own = k == self.primary and has_funnel and rho_inf is not None
             peak = _peak(e)
@@ -221,14 +258,13 @@ class CaseFigures:
                 in_view = w.any() and np.nanmin(1e6 * rho[w]) < 1.25 * peak
                 label = (f"{funnel_of} ($\\rho_\\infty$ = {1e6 * rho_inf:g} $\\mu$m)" if own
                          else funnel_of if in_view else None)
-                ax.plot(t_p[w], 1e6 * rho[w], label=label, **_FUNNEL_STYLE)
-                ax.plot(t_p[w], -1e6 * rho[w], **_FUNNEL_STYLE)
-            ax.plot(t[sel], e, color=self.colors[k], linewidth=0.9, label=self._label(k))
+                _plot(ax, t_p[w], 1e6 * rho[w], label=label, **_FUNNEL_STYLE)
+                _plot(ax, t_p[w], -1e6 * rho[w], **_FUNNEL_STYLE)
+            _plot(ax, t[sel], e, color=self.colors[k], linewidth=0.9, label=self._label(k))
             if peak > 0:
                 ax.set_ylim(-1.25 * peak, 1.25 * peak)
             if sel.any():
-                h = float(self.config.controller_period_s)
-                ax.set_xlim(max(0.0, t[sel][-1] + h - self.window_s), t[sel][-1] + h)
+                ax.set_xlim(max(0.0, self._end_of(k) - self.window_s), self._end_of(k))
             ax.legend(loc="upper right", fontsize=7, framealpha=0.9, handlelength=1.0)
             ax.set_ylabel(r"$e$ ($\mu$m)")
             if row == 0:
@@ -238,21 +274,21 @@ class CaseFigures:
             _finish(ax, "time (s)" if last or any_diverged else None)
             if not (last or any_diverged):
                 ax.tick_params(labelbottom=False)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
     def control(self, path: Path) -> Path:
         """u of the primary controller. When a few early samples dwarf the rest (a
         start-up spike), the axis is fitted to the rest and the spike is noted."""
         prim = self._trace(self.primary)
         t, u = channel(prim, "t_s"), channel(prim, "u")
-        fig, axes = _new_figure()
+        fig, axes = new_figure()
         ax = axes[0, 0]
         valve = self.settings.get("plant", {}).get("valve", {})
-        ax.plot(t, u, color=self.colors[self.primary], linewidth=0.8, label=f"$u$ of {self._primary_label()}")
+        _plot(ax, t, u, color=self.colors[self.primary], linewidth=0.8, label=f"$u$ of {self._primary_label()}")
         typical = _peak(u[t >= self.duration_s - self.window_s])
         if valve.get("saturation"):
             limit = float(valve.get("saturation_v", 0.0))
-            ax.plot(t, channel(prim, "u_valve"), color="tab:red", linewidth=0.8, alpha=0.8,
+            _plot(ax, t, channel(prim, "u_valve"), color="tab:red", linewidth=0.8, alpha=0.8,
                     label=f"$u$ at the valve (saturation $\\pm${limit:g} V)")
             for sign in (1, -1):
                 ax.axhline(sign * limit, **_BOX_STYLE)
@@ -265,13 +301,13 @@ class CaseFigures:
             ax.set_title(f"off the axis: {int(outside.sum())} samples, up to |u| = {peak:.3g} V at t = {t[k]:.4g} s",
                          loc="right", fontsize=7, color="0.3")
         ax.set_ylabel("control input $u$ (V)")
-        fig.suptitle(f"{self.title}: control input of {self._primary_label()}")
+        fig.suptitle(f"{self.title}: control input of {self._primary_label()}" + self.caption)
         ax.set_xlim(0, self.duration_s)
         handles = ax.get_lines()[:2] if valve.get("saturation") else ax.get_lines()[:1]
         fig.legend(handles, [h.get_label() for h in handles], loc="outside lower center", fontsize=8, ncol=2,
                    frameon=False)
         _finish(ax)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
     def has_estimates(self) -> bool:
         return _defined(channel(self._trace(self.primary), "theta1_hat"))
@@ -288,7 +324,7 @@ class CaseFigures:
         theta_true = np.asarray(self.config.theta_true, dtype=float)
         lo = np.asarray(self.config.theta_min, dtype=float)
         hi = np.asarray(self.config.theta_max, dtype=float)
-        fig, axes = _new_figure(2, 2, height=2.9, width=9.0)
+        fig, axes = new_figure(2, 2, height=2.9, width=9.0)
         handles = []
         for i, ax in enumerate(axes.flat):
             name, unit = _THETA_LABELS[i]
@@ -300,7 +336,7 @@ class CaseFigures:
             if exponent:
                 unit = f"$10^{{{exponent}}}$ {unit}"
             est = channel(prim, f"theta{i + 1}_hat")
-            handles = ax.plot(t, scale * est, color="tab:blue", linewidth=1.2,
+            handles = _plot(ax, t, scale * est, color="tab:blue", linewidth=1.2,
                               label=f"estimate of {self._primary_label()}")
             handles.append(ax.axhline(scale * theta_true[i], label=r"true $\theta$", **_TRUE_STYLE))
             handles.append(ax.axhline(scale * lo[i], label="projection box", **_BOX_STYLE))
@@ -311,9 +347,9 @@ class CaseFigures:
             ax.set_ylabel(unit)
             ax.set_xlim(0, self.duration_s)
             _finish(ax, "time (s)" if i >= 2 else None)
-        fig.suptitle(f"{self.title}: parameter estimates of {self._primary_label()}")
+        fig.suptitle(f"{self.title}: parameter estimates of {self._primary_label()}" + self.caption)
         fig.legend(handles, [h.get_label() for h in handles], loc="outside lower center", ncol=3, fontsize=8)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
     def _fit_estimate_axis(self, ax, t: np.ndarray, est: np.ndarray, fixed: list, unscale: float) -> None:
         late = est[(t >= 0.02 * self.duration_s) & np.isfinite(est)]
@@ -335,19 +371,19 @@ class CaseFigures:
     def networks(self, path: Path) -> Path:
         prim = self._trace(self.primary)
         t = channel(prim, "t_s")
-        fig, axes = _new_figure(2, 1, height=2.8)
+        fig, axes = new_figure(2, 1, height=2.8)
         for ax, name, label, unit in (
             (axes[0, 0], "nn1_m_s2", "output of network 1", r"m/s$^2$"),
             (axes[1, 0], "nn2_m_s3", "output of network 2", r"m/s$^3$"),
         ):
-            ax.plot(t, channel(prim, name), color=self.colors[self.primary], linewidth=1.0,
+            _plot(ax, t, channel(prim, name), color=self.colors[self.primary], linewidth=1.0,
                     label=self._primary_label())
             ax.set_title(label, fontsize=10, loc="left")
             ax.set_ylabel(f"{name.split('_')[0]} ({unit})")
             ax.set_xlim(0, self.duration_s)
             _finish(ax)
-        fig.suptitle(f"{self.title}: network outputs of {self._primary_label()}")
-        return _save(fig, path)
+        fig.suptitle(f"{self.title}: network outputs of {self._primary_label()}" + self.caption)
+        return save_figure(fig, path)
 
     def has_noise(self) -> bool:
         noise = self.settings.get("plant", {}).get("position_noise", {})
@@ -358,11 +394,11 @@ class CaseFigures:
         t = channel(prim, "t_s")
         n = channel(prim, "x1_measured_m") - channel(prim, "x1_m")
         settings = self.settings.get("plant", {}).get("position_noise", {})
-        fig, axes = _new_figure()
+        fig, axes = new_figure()
         ax = axes[0, 0]
-        ax.plot(t, 1e6 * n, color="tab:blue", linewidth=0.4)
+        _plot(ax, t, 1e6 * n, color="tab:blue", linewidth=0.4)
         ax.set_ylabel(r"$x_{1,\mathrm{measured}} - x_1$ ($\mu$m)")
-        fig.suptitle(f"{self.title}: position-sensor noise (run of {self._primary_label()})")
+        fig.suptitle(f"{self.title}: position-sensor noise (run of {self._primary_label()})" + self.caption)
         ax.set_xlim(0, self.duration_s)
         finite = n[np.isfinite(n)]
         text = f"sample std {1e6 * float(np.std(finite)):.1f} $\\mu$m" if finite.size else ""
@@ -373,7 +409,7 @@ class CaseFigures:
             ax.text(0.01, 0.97, text, transform=ax.transAxes, va="top", fontsize=8,
                     bbox=dict(facecolor="white", alpha=0.85, edgecolor="0.7"))
         _finish(ax)
-        return _save(fig, path)
+        return save_figure(fig, path)
 
     # -- all -----------------------------------------------------------------
     def plan(self) -> list[tuple[str, Callable[[Path], Path]]]:

@@ -18,15 +18,10 @@ changes.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from ehservo import _core
-from ehservo.scenarios import load_case
-
-_U = _core.TRACE_CHANNELS.index("u")
+from ehservo.scenarios import load_case, loop_overrides
 
 
 @dataclass(frozen=True)
@@ -38,23 +33,19 @@ class MarginResult:
     reason: str  # why first_unclean_period_s is not clean
 
 
+def unclean_reason(metrics: dict, valve_limit: float) -> str:
+    """Why a run (its SimulationResult.metrics) is not clean, or '' if it is."""
+    if metrics["diverged"]:
+        return f"diverged at t = {metrics['diverged_at_s']:.4g} s"
+    peak = metrics["run_max_abs_u"]
+    if peak is None or peak > valve_limit:
+        return f"max |u| = {peak:.3g} beyond ±{valve_limit:g}"
+    return ""
+
+
 def run_is_clean(config: _core.CaseConfig, controller: str, valve_limit: float) -> tuple[bool, str]:
-    result = _core.simulate(config, controller)
-    if result.diverged:
-        return False, f"diverged at t = {result.diverged_at_s:.4g} s"
-    peak = float(np.max(np.abs(result.trace[:, _U])))
-    if peak > valve_limit:
-        return False, f"max |u| = {peak:.3g} beyond ±{valve_limit:g}"
-    return True, ""
-
-
-def _config_at(source, period_s: float, base_period_s: float, base_substeps: int, overrides):
-    plant_step = base_period_s / base_substeps
-    substeps = max(1, math.ceil(period_s / plant_step - 1e-9))
-    return load_case(
-        source,
-        {**overrides, "simulation.controller_period_s": period_s, "simulation.plant_substeps": substeps},
-    )
+    reason = unclean_reason(_core.simulate(config, controller, trace=False).metrics, valve_limit)
+    return not reason, reason
 
 
 def period_margin(
@@ -72,12 +63,11 @@ def period_margin(
     base = load_case(source, overrides)
     d = base.to_dict()
     base_period = d["simulation"]["controller_period_s"]
-    base_substeps = d["simulation"]["plant_substeps"]
     limit = d["plant"]["valve"]["saturation_v"]
     label = base.label(controller)
 
     def clean(period: float) -> tuple[bool, str]:
-        return run_is_clean(_config_at(source, period, base_period, base_substeps, overrides), controller, limit)
+        return run_is_clean(load_case(source, {**overrides, **loop_overrides(base, period)}), controller, limit)
 
     ok, reason = clean(base_period)
     if not ok:

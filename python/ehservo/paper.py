@@ -41,7 +41,7 @@ def _ratio(ours, paper: float):
 
 
 def comparison(rows: Sequence[PublishedRow], metrics: Sequence[Mapping]) -> list[dict]:
-    """Each published row beside our metrics of it (tracking_metrics): max |e| and RMS e with their ratios,
+    """Each published row beside our metrics of it (SimulationResult.metrics): max |e| and RMS e with their ratios,
     the paper's Average μ beside our mean e and mean |e|."""
     return [{"case": row.case, "key": row.key, "label": row.label,
              "paper_max_abs_e": row.max_abs_e, "max_abs_e": m["max_abs_e"],

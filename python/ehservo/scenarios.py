@@ -46,10 +46,28 @@ def toml_literal(value: Any) -> str:
             return "inf" if value > 0 else "-inf"
         return repr(float(value))  # float(): NumPy's floats are floats, but their repr is np.float64(...)
     if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
+        return json.dumps(value, ensure_ascii=False)  # a JSON string is a valid TOML basic string
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(toml_literal(v) for v in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} as a TOML value: {value!r}")
+
+
+def toml_document(values: Mapping[str, Any], header: str = "") -> str:
+    """A scenario's to_dict() (nested dicts, values TOML can hold) as a TOML file: the keys of a table first,
+    then its sub-tables, in order. `header` lines become comments at the top."""
+    lines = [f"# {line}" for line in header.splitlines()]
+
+    def table(path: str, d: Mapping[str, Any]) -> None:
+        scalars = [(k, v) for k, v in d.items() if not isinstance(v, Mapping)]
+        if path:
+            lines.extend(["", f"[{path}]"])
+        lines.extend(f"{k} = {toml_literal(v.tolist() if hasattr(v, 'tolist') else v)}" for k, v in scalars)
+        for k, v in d.items():
+            if isinstance(v, Mapping):
+                table(f"{path}.{k}" if path else k, v)
+
+    table("", values)
+    return "\n".join(lines) + "\n"
 
 
 def _overrides(overrides: Mapping[str, Any] | None) -> list[tuple[str, str]]:
@@ -72,6 +90,21 @@ def load_case_text(text: str, name: str = "<string>", overrides: Mapping[str, An
     return _core.load_case_text(text, name, _overrides(overrides))
 
 
-def simulate(config: _core.CaseConfig, controller: str) -> _core.SimulationResult:
-    """Runs one controller of the scenario in C++ (GIL released) and returns its trace."""
-    return _core.simulate(config, controller)
+def loop_overrides(config: _core.CaseConfig, period_s: float, delay_periods: int | None = None) -> dict:
+    """Overrides that run the scenario's controller every `period_s` (and `delay_periods` periods of input
+    delay, if given) with the plant still integrated at the scenario's own step or finer: plant_substeps
+    grows with the period, so only the controller's sampling changes."""
+    sim = config.to_dict()["simulation"]
+    plant_step = sim["controller_period_s"] / sim["plant_substeps"]
+    out = {"simulation.controller_period_s": period_s,
+           "simulation.plant_substeps": max(1, math.ceil(period_s / plant_step - 1e-9))}
+    if delay_periods is not None:
+        out["simulation.input_delay_periods"] = delay_periods
+    return out
+
+
+def simulate(config: _core.CaseConfig, controller: str, *, trace: bool | None = None,
+             trace_every: int | None = None) -> _core.SimulationResult:
+    """Runs one controller of the scenario in C++ (GIL released): its metrics, computed as the run goes, and its
+    trace, one row per `trace_every` samples or none with trace=False (default: the scenario's [simulation])."""
+    return _core.simulate(config, controller, trace=trace, trace_every=trace_every)

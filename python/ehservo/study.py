@@ -7,10 +7,13 @@
   (all bounds 1: the equations exactly as printed);
 * initial estimates: the Case 2 ranking with θ̂(0) kept as printed and with
   θ̂(0) projected onto the box first;
-* margin: the largest clean controller period of every controller.
+* margin: the largest clean controller period of every controller;
+* robustness: PPNARC, PPARC and PID over the same Monte Carlo set of Case 2 plants, with the paper's gains
+  at 10 kHz, with the paper's gains in the CANopen loop (1 kHz, one period of delay), and with gains tuned
+  for that loop by ``ehservo tune`` (``firmware_config/cases/tuned/``).
 
 Each study is a function returning plain data; ``run_all`` writes
-``study.json`` and ``study.md``.
+``study.json`` and ``study.md``. The robustness study runs on Dask (its client is ``run_all``'s).
 """
 
 from __future__ import annotations
@@ -23,8 +26,7 @@ from typing import Callable, TextIO
 
 from ehservo import _core
 from ehservo.margin import period_margin
-from ehservo.metrics import tracking_metrics
-from ehservo.scenarios import load_case
+from ehservo.scenarios import case_path, config_root, load_case, loop_overrides
 
 
 def _ppnarc_keys(config: _core.CaseConfig) -> list[str]:
@@ -34,7 +36,7 @@ def _ppnarc_keys(config: _core.CaseConfig) -> list[str]:
 
 def _metrics(case: int, key: str, overrides: dict | None = None) -> dict:
     config = load_case(case, overrides)
-    return tracking_metrics(_core.simulate(config, key), config)
+    return _core.simulate(config, key, trace=False).metrics
 
 
 def funnel_study(cases=(1, 2)) -> list[dict]:
@@ -114,6 +116,69 @@ def margin_study(cases=(1, 2, 3)) -> list[dict]:
     return rows
 
 
+ROBUSTNESS_CASE = 2
+ROBUSTNESS_CONTROLLERS = ("C1", "C3", "PID")  # PPNARC, PPARC, PID of Case 2
+CANOPEN_LOOP = (1e-3, 1)  # period, delay
+# The machine's valve: a 600 Hz high-response spool (the realistic rig's), drawn over 300-900 Hz; Case 2's
+# 80 Hz is a placeholder the paper's gains were never meant for (README: the realistic rig). The plant is
+# integrated at 50 µs for it. The tuned files were tuned on these plants (seed 1); the study draws others.
+ROBUSTNESS_OVERRIDES = {"plant.valve.spool_natural_frequency_rad_s": 3769.9, "simulation.plant_substeps": 2}
+TUNING_SEED, STUDY_SEED = 1, 2
+
+
+def tuned_scenario(case: int, key: str) -> Path:
+    """The shipped scenario with controller `key`'s gains tuned for the CANopen loop (``ehservo tune``)."""
+    return config_root() / "cases" / "tuned" / f"case{case}_{key}_1khz_delay1.toml"
+
+
+def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED) -> list[dict]:
+    """Median, p95 and worst max |e| and the clean share of each controller over the same `plants` plants
+    (robustness.plants' default distributions): the README's table (``table = "loops"``: the three loops of
+    the module docstring), then what separates them (``table = "parts"``: the paper's gains with a noiseless
+    sensor, the period without the delay, the paper's gains with only the robust terms softened as tuned,
+    the tuned gains without the delay, and tuned PPNARC without its networks)."""
+    from ehservo.robustness.plants import DEFAULT_MARGIN, DEFAULT_VARY, PlantSet
+    from ehservo.robustness.report import statistics
+    from ehservo.robustness.runner import run_plants
+
+    def plant_set(path: Path, overrides: dict, vary=DEFAULT_VARY) -> PlantSet:
+        return PlantSet.of_scenario(path, overrides, vary=vary, margin=DEFAULT_MARGIN, seed=seed)
+
+    def tuned(key: str, **overrides) -> PlantSet:
+        return plant_set(tuned_scenario(ROBUSTNESS_CASE, key), overrides)
+
+    def tuned_robust_terms(key: str) -> dict:
+        robust = load_case(tuned_scenario(ROBUSTNESS_CASE, key)).to_dict()["controllers"][key]["robust"]
+        return {f"controllers.{key}.robust.{k}": robust[k] for k in ("sigma1_m2_s3", "sigma2_m2_s5")}
+
+    paper = case_path(ROBUSTNESS_CASE)
+    base = load_case(paper, ROBUSTNESS_OVERRIDES)
+    canopen = {**ROBUSTNESS_OVERRIDES, **loop_overrides(base, *CANOPEN_LOOP)}
+    no_delay = {**ROBUSTNESS_OVERRIDES, **loop_overrides(base, CANOPEN_LOOP[0], 0)}
+    funnel = ROBUSTNESS_CONTROLLERS[:2]  # PPNARC, PPARC
+    loops = [
+        ("loops", "paper gains, 10 kHz, no delay", ROBUSTNESS_CONTROLLERS,
+         lambda key: plant_set(paper, ROBUSTNESS_OVERRIDES)),
+        ("loops", "paper gains, 1 kHz, 1 period of delay", ROBUSTNESS_CONTROLLERS, lambda key: plant_set(paper, canopen)),
+        ("loops", "tuned, 1 kHz, 1 period of delay", ROBUSTNESS_CONTROLLERS, tuned),
+        ("parts", "paper gains, 10 kHz, no delay, a noiseless sensor", ROBUSTNESS_CONTROLLERS,
+         lambda key: plant_set(paper, ROBUSTNESS_OVERRIDES, tuple(v for v in DEFAULT_VARY if v != "noise"))),
+        ("parts", "paper gains, 1 kHz, no delay", funnel, lambda key: plant_set(paper, no_delay)),
+        ("parts", "paper gains with the tuned σ1, σ2, 1 kHz, 1 period of delay", funnel,
+         lambda key: plant_set(paper, {**canopen, **tuned_robust_terms(key)})),
+        ("parts", "tuned, 1 kHz, no delay", ROBUSTNESS_CONTROLLERS,
+         lambda key: tuned(key, **{"simulation.input_delay_periods": 0})),
+        ("parts", "tuned PPNARC without its networks, 1 kHz, 1 period of delay", funnel[:1],
+         lambda key: tuned(key, **{f"controllers.{key}.networks": False})),
+    ]
+    rows = []
+    for table, loop, keys, plants_for in loops:
+        for key in keys:
+            (stats,) = statistics(run_plants(client, plants_for(key), plants, [key]), [key])
+            rows.append({"table": table, "loop": loop, **stats})
+    return rows
+
+
 def _fmt(x) -> str:
     if x is None:
         return "—"
@@ -160,7 +225,39 @@ def _markdown(study: dict) -> str:
 
     for r in study["margin"]:
         lines.append(f"| {r['case']} | {r['controller']} ({r['label']}) | {cell(r['as_printed'])} | {cell(r['projected'])} |")
+    if "robustness" in study:
+        rows = study["robustness"]
+        lines += ["", f"## Robustness over {rows[0]['runs']} plants (Case {ROBUSTNESS_CASE}): max |e| "
+                  "over the metrics window, and the share of clean runs", "",
+                  f"The same plants in every cell (`ehservo.robustness.plants`, seed {STUDY_SEED}, margin 0.1; the "
+                  f"tuned gains were tuned on other plants, seed {TUNING_SEED}), with a 600 Hz spool drawn over "
+                  "300-900 Hz. A diverged run counts as infinite in the percentiles.", "",
+                  robustness_table([r for r in rows if r["table"] == "loops"]), "",
+                  "What separates the loops:", "", robustness_table([r for r in rows if r["table"] == "parts"])]
     return "\n".join(lines) + "\n"
+
+
+def robustness_table(rows: list[dict]) -> str:
+    """The README's table: one row per loop, per controller its median / p95 / worst max |e| and clean share."""
+    keys = list(dict.fromkeys(r["controller"] for r in rows))
+    labels = {r["controller"]: r["label"] for r in rows}
+
+    def e(x):
+        return "div." if x == float("inf") else _fmt(x)
+
+    head = "| loop | " + " | ".join(f"{labels[k]}: median / p95 / worst max \\|e\\| (m), clean" for k in keys) + " |"
+    lines = [head, "|---|" + "---|" * len(keys)]
+    for loop in dict.fromkeys(r["loop"] for r in rows):
+        cells = []
+        for k in keys:
+            r = next((r for r in rows if r["loop"] == loop and r["controller"] == k), None)
+            if r is None:
+                cells.append("")
+                continue
+            cells.append(f"{e(r['median_max_abs_e'])} / {e(r['p95_max_abs_e'])} / {e(r['worst_max_abs_e'])}, "
+                         f"{r['clean_share']:.0%}")
+        lines.append(f"| {loop} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 STUDIES: dict[str, Callable[[], list]] = {
@@ -171,12 +268,16 @@ STUDIES: dict[str, Callable[[], list]] = {
 }
 
 
-def run_all(out_dir: Path, log: TextIO) -> dict:
+def run_all(out_dir: Path, log: TextIO, client=None, plants: int = 1000) -> dict:
+    """Every study of STUDIES, then the robustness study on `client` (skipped without one)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     study = {}
     for name, fn in STUDIES.items():
         print(f"study: {name} …", file=log, flush=True)
         study[name] = fn()
+    if client is not None:
+        print(f"study: robustness over {plants} plants …", file=log, flush=True)
+        study["robustness"] = robustness_study(client, plants)
     # Written under temporary names and renamed, so a failure leaves no half file.
     for name, text in (("study.json", json.dumps(study, indent=2) + "\n"), ("study.md", _markdown(study))):
         partial = out_dir / f".{name}.partial"

@@ -108,8 +108,13 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   if (c.simulation.input_delay_periods < 0 || c.simulation.input_delay_periods > kMaxInputDelayPeriods)
     v.fail("simulation.input_delay_periods", std::to_string(c.simulation.input_delay_periods) + " must lie in [0, " +
                                                  std::to_string(kMaxInputDelayPeriods) + "]");
-  if (c.simulation.controller_period_s > 0 && c.simulation.duration_s / c.simulation.controller_period_s > 1e8)
-    v.fail("simulation.duration_s", "more than 1e8 samples: the trace would not fit in memory");
+  // The streaming metrics have no limit of their own; 1e9 samples keeps every count well inside int64 and is
+  // more than a day at 10 kHz.
+  if (c.simulation.controller_period_s > 0 && c.simulation.duration_s / c.simulation.controller_period_s > 1e9)
+    v.fail("simulation.duration_s", "more than 1e9 samples of simulation.controller_period_s");
+  if (c.simulation.trace_every < 1)
+    v.fail("simulation.trace_every", std::to_string(c.simulation.trace_every) +
+                                         " must be at least 1 (simulation.trace = false keeps no trace)");
   v.at_least("metrics.window_s", c.metrics.window_s, "simulation.controller_period_s",
              c.simulation.controller_period_s);
   v.at_least("simulation.duration_s", c.simulation.duration_s, "metrics.window_s", c.metrics.window_s);

@@ -107,14 +107,40 @@ inline AnyController make_controller(const CaseConfig& c, const ControllerSpec& 
 
 inline AsymmetricCylinder make_plant(const CaseConfig& c) { return AsymmetricCylinder(c.plant, c.disturbances); }
 
+// ρ∞ of the scenario, the settle time's bound: C1's, else the first
+// controller's with a performance function; NaN if none has one.
+inline Scalar settle_bound_m(const CaseConfig& c) noexcept {
+  const ControllerSpec* c1 = c.find("C1");
+  if (c1)
+    if (const auto* g = std::get_if<PpnarcGains>(&c1->gains)) return g->performance.rho_inf_m;
+  for (const ControllerSpec& spec : c.controllers)
+    if (const auto* g = std::get_if<PpnarcGains>(&spec.gains)) return g->performance.rho_inf_m;
+  return kNoValue;
+}
+
+inline MetricsWindow metrics_window(const CaseConfig& c) noexcept {
+  MetricsWindow w;
+  w.samples = c.simulation.samples();
+  w.window_samples = window_samples(c.metrics.window_s, c.simulation.controller_period_s);
+  w.period_s = c.simulation.controller_period_s;
+  w.settle_bound_m = settle_bound_m(c);
+  return w;
+}
+
 // Runs one controller of the scenario over the whole simulation: one
-// dispatch on the controller's type, then a concrete, inlined loop.
-inline void run_scenario(const CaseConfig& c, const ControllerSpec& spec, Trace& trace) {
+// dispatch on the controller's type, then a concrete, inlined loop. The
+// trace and the metrics are sized here (setup); a second run of the same
+// size reuses their memory.
+inline RunMetrics run_scenario(const CaseConfig& c, const ControllerSpec& spec, Trace& trace,
+                               StreamingMetrics& metrics) {
   AnyController controller = make_controller(c, spec, c.simulation.controller_period_s);
   const AsymmetricCylinder plant = make_plant(c);
-  trace.allocate(c.simulation.samples());
-  controller.visit(
-      [&](auto& ctrl) { simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, c.simulation, trace); });
+  trace.allocate(c.simulation.samples(), trace_every_of(c.simulation));
+  metrics.prepare(metrics_window(c));
+  controller.visit([&](auto& ctrl) {
+    simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, c.simulation, trace, metrics);
+  });
+  return metrics.finish(trace.diverged);
 }
 
 }  // namespace ehservo

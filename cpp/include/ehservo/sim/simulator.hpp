@@ -1,8 +1,9 @@
 // Deterministic fixed-step closed-loop simulation.
 //
 // At each sample t_k = k·h (h the controller period; t_k by multiplication,
-// never by accumulation) the sensor is read, the controller computes u_k, a
-// trace row is written, and the plant is integrated over [t_k, t_k + h] by
+// never by accumulation) the sensor is read, the controller computes u_k, the
+// metrics take the sample (run_metrics.hpp), every trace_every-th sample
+// writes a trace row, and the plant is integrated over [t_k, t_k + h] by
 // `plant_substeps` classic RK4 steps with u_{k−d} held (zero-order hold; d =
 // input_delay_periods, u = 0 before the first command arrives). The
 // reference and the disturbances along the run come from a ReferenceGrid and
@@ -20,6 +21,7 @@
 #include "ehservo/control/reference_trajectory.hpp"
 #include "ehservo/plant/asymmetric_cylinder.hpp"
 #include "ehservo/plant/position_sensor.hpp"
+#include "ehservo/sim/run_metrics.hpp"
 
 namespace ehservo {
 
@@ -33,6 +35,10 @@ struct SimulationParams {
   // paper's loop; 1 models the CANopen loop, where the u computed from the
   // samples of one SYNC reaches the valve with the next.
   int input_delay_periods = 0;
+  // The trace keeps samples 0, N, 2N, … (N = trace_every), or none: the
+  // metrics never need it, so a run's memory need not grow with its length.
+  bool trace = true;
+  int trace_every = 1;
 
   template <class V>
   void visit(V& v) {
@@ -40,6 +46,8 @@ struct SimulationParams {
     v("controller_period_s", controller_period_s);
     v("plant_substeps", plant_substeps);
     v("input_delay_periods", input_delay_periods);
+    v("trace", trace);
+    v("trace_every", trace_every);
   }
 
   Eigen::Index samples() const noexcept {
@@ -88,20 +96,41 @@ using TraceMatrix = Eigen::Matrix<Scalar, Eigen::Dynamic, kTraceChannelCount, Ei
 
 struct Trace {
   TraceMatrix data;               // allocated by allocate(), before the run
-  Eigen::Index rows_written = 0;  // < rows() only if the run diverged
+  Eigen::Index rows_written = 0;  // fewer than rows() only if the run diverged
+  int every = 1;                  // a row per `every` samples; 0: no rows
   bool diverged = false;          // a state or u became non-finite
   Scalar diverged_at_s = 0;
   std::uint64_t funnel_clips = 0;
 
+  // Rows of a run of `samples` samples keeping every `every`-th: samples 0,
+  // every, 2·every, …, and one more for the sample at which a run diverges.
+  static Eigen::Index rows_for(Eigen::Index samples, int every) noexcept {
+    return every > 0 ? (samples + every - 1) / every + 1 : 0;
+  }
+
   // Setup: the only allocation of a simulation. Rows past rows_written are
   // left unwritten: the run writes every row it reports, and filling a Case
   // 2 trace (20 MB) first was a memset of about 1 ms, 5 % of the run.
-  void allocate(Eigen::Index rows) { data.resize(rows, kTraceChannelCount); }
+  void allocate(Eigen::Index samples, int every_n = 1) {
+    every = every_n;
+    data.resize(rows_for(samples, every), kTraceChannelCount);
+  }
+
+  // The rows the run wrote.
+  auto written() const { return data.topRows(rows_written); }
 };
 
-inline void write_row(Trace& trace, Eigen::Index k, Scalar t, const Reference& r, const PlantState& s,
-                      const Measurement& y, Scalar u, Scalar u_valve, const ControllerDiagnostics& d) noexcept {
-  auto row = trace.data.row(k);
+inline int trace_every_of(const SimulationParams& sim) noexcept { return sim.trace ? sim.trace_every : 0; }
+
+// Bytes the trace of a run with these parameters holds.
+inline std::uint64_t trace_bytes(const SimulationParams& sim) noexcept {
+  return static_cast<std::uint64_t>(Trace::rows_for(sim.samples(), trace_every_of(sim))) * kTraceChannelCount *
+         sizeof(Scalar);
+}
+
+inline void write_row(Trace& trace, Scalar t, const Reference& r, const PlantState& s, const Measurement& y,
+                      Scalar u, Scalar u_valve, const ControllerDiagnostics& d) noexcept {
+  auto row = trace.data.row(trace.rows_written);
   row[kTime] = t;
   row[kReference] = r.x;
   row[kReferenceVelocity] = r.v;
@@ -125,8 +154,7 @@ inline void write_row(Trace& trace, Eigen::Index k, Scalar t, const Reference& r
   row[kCommandModel] = d.u_a;
   row[kCommandRobust] = d.u_s;
   row[kObserverDisturbance] = d.disturbance;
-  trace.rows_written = k + 1;
-  trace.funnel_clips = d.funnel_clips;
+  ++trace.rows_written;
 }
 
 // The plant as a sampled-data system: measure() reads the sensors at a
@@ -183,19 +211,24 @@ class SampledPlant {
   DisturbanceGrid disturbances_;
 };
 
-// Runs the closed loop from `initial` for sim.samples() samples into the
-// preallocated `trace`. The controller is reset first. Allocates nothing,
-// never throws; `trace` must have been allocated with sim.samples() rows.
+// Runs the closed loop from `initial` for sim.samples() samples, into the
+// preallocated `trace` (allocated for sim.samples() and its decimation) and
+// `metrics` (prepared for sim.samples()). The controller is reset first.
+// Allocates nothing, never throws.
 template <class Controller>
 void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const TrajectoryParams& trajectory,
-              Controller& controller, const SimulationParams& sim, Trace& trace) noexcept {
+              Controller& controller, const SimulationParams& sim, Trace& trace,
+              StreamingMetrics& metrics) noexcept {
   const Scalar h = sim.controller_period_s;
-  const Eigen::Index n = trace.data.rows();
+  const Eigen::Index n = sim.samples();
   SampledPlant loop(plant, initial, sim);
   ReferenceGrid reference(trajectory, h);
   controller.reset();
+  metrics.restart();
   trace.rows_written = 0;
   trace.diverged = false;
+  trace.funnel_clips = 0;
+  int until_row = 0;  // samples until the next trace row (a countdown: no division per sample)
   for (Eigen::Index k = 0; k < n; ++k) {
     const Scalar t = static_cast<Scalar>(k) * h;
     const Reference r = reference.at(t);
@@ -203,14 +236,24 @@ void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const 
     const Measurement y = loop.measure(t);
     const Scalar u = controller.update(t, r, y);
     const ControllerDiagnostics& d = controller.diagnostics();
+    trace.funnel_clips = d.funnel_clips;
+    // The true error, not the measured one; u at or beyond the valve's rated input counts as saturated
+    // whether or not the plant models the clip.
+    metrics.add(s.position() - r.x, u, d.rho, !(std::abs(u) < plant.params().valve.saturation_v));
     if (!std::isfinite(u) || !s.q.allFinite()) {
-      write_row(trace, k, t, r, s, y, u, u, d);
+      if (trace.every > 0) write_row(trace, t, r, s, y, u, u, d);
       trace.diverged = true;
       trace.diverged_at_s = t;
       return;
     }
     const Scalar applied = loop.hold(u, t);
-    write_row(trace, k, t, r, s, y, u, plant.valve_input(applied), d);
+    if (trace.every > 0) {
+      if (until_row == 0) {
+        write_row(trace, t, r, s, y, u, plant.valve_input(applied), d);
+        until_row = trace.every;
+      }
+      --until_row;
+    }
   }
 }
 

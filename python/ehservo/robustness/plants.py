@@ -1,0 +1,214 @@
+"""The plants of a Monte Carlo set: what is drawn, from which distribution, and how sample i follows from
+the seed.
+
+Distributions. Every interval [lo, hi] below is widened by ``margin · (hi − lo)`` on each side (``--margin``,
+default 0.1); the phases are not. θ's physical parameters are uniform over the interval Table 2's box
+(``parameter_box``) gives them at the scenario's nominal mass and bulk modulus:
+
+    friction      plant.viscous_friction_n_s_per_m     m·[θ1min, θ1max]
+    bulk_modulus  plant.bulk_modulus_pa                m·[θ2min, θ2max]
+    leakage       plant.internal_leakage_m3_per_s_pa   m·[θ3min, θ3max] / βe
+    valve_gain    plant.valve_gain_kq                  m·[θ4min, θ4max] / βe
+    mass          plant.mass_kg                        [0.8, 1.2]·m                (only if asked)
+    spool         plant.valve.spool_dynamics = true, spool_natural_frequency_rad_s  [0.5, 1.5]·ωn
+    noise         plant.position_noise.enabled = true, power_m2_s  [0.5, 1.5]·P, a seed per sample
+    disturbance   amplitudes of d1, d2  [0.5, 1.5]·nominal; phases uniform over [0, 2π)
+    period        simulation.controller_period_s       [0.5, 1.5]·h, the plant's step kept  (only if asked)
+    delay         simulation.input_delay_periods       d or d + 1, equally likely   (only if asked)
+
+Sample i of seed S draws each quantity j (its place in this table) from ``numpy.random.default_rng([S, i, j])``:
+a sample depends on (S, i) alone, whatever the number of workers or the chunking, and asking for one more
+quantity changes no other quantity's draw.
+
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from ehservo import _core
+from ehservo.scenarios import load_case, load_case_text, loop_overrides, toml_document
+
+DEFAULT_MARGIN = 0.1
+
+
+class MonteCarloError(ValueError):
+    """Bad Monte Carlo input, found before any run: the message names what is wrong."""
+
+
+@dataclass(frozen=True)
+class Interval:
+    """One drawn value: uniform over [lo, hi], widened by the margin, positive."""
+
+    key: str
+    lo: float
+    hi: float
+    integer: bool = False
+
+    def widened(self, margin: float) -> tuple[float, float]:
+        w = margin * (self.hi - self.lo)
+        return self.lo - w, self.hi + w
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    name: str
+    default: bool  # drawn unless --vary names the set
+    intervals: Callable[[dict], list[Interval]]  # from the scenario's to_dict()
+    fixed: Callable[[dict], dict] = lambda d: {}  # keys set alongside (switches)
+    phases: Callable[[dict], list[str]] = lambda d: []  # keys drawn uniform over [0, 2π)
+    seed_key: Optional[str] = None  # a key drawn as a seed in [1, 2³¹)
+
+    def draw(self, rng: np.random.Generator, d: dict, margin: float) -> dict:
+        out = dict(self.fixed(d))
+        for iv in self.intervals(d):
+            lo, hi = iv.widened(0.0 if iv.integer else margin)
+            out[iv.key] = int(rng.integers(int(lo), int(hi) + 1)) if iv.integer else float(rng.uniform(lo, hi))
+        for key in self.phases(d):
+            out[key] = float(rng.uniform(0.0, 2 * math.pi))
+        if self.seed_key:
+            out[self.seed_key] = int(rng.integers(1, 2**31))
+        return out
+
+
+def _theta(d: dict, i: int) -> tuple[float, float]:
+    return float(d["parameter_box"]["theta_min"][i]), float(d["parameter_box"]["theta_max"][i])
+
+
+def _box(key: str, i: int, per: Callable[[dict], float]) -> Callable[[dict], list[Interval]]:
+    def intervals(d: dict) -> list[Interval]:
+        lo, hi = _theta(d, i)
+        return [Interval(key, lo * per(d), hi * per(d))]
+    return intervals
+
+
+def _relative(key: str, path: Sequence[str], lo: float, hi: float) -> Callable[[dict], list[Interval]]:
+    def intervals(d: dict) -> list[Interval]:
+        value = d
+        for p in path:
+            value = value[p]
+        return [Interval(key, lo * float(value), hi * float(value))]
+    return intervals
+
+
+def _mass(d: dict) -> float:
+    return float(d["plant"]["mass_kg"])
+
+
+def _mass_per_bulk(d: dict) -> float:
+    return float(d["plant"]["mass_kg"]) / float(d["plant"]["bulk_modulus_pa"])
+
+
+def _disturbance_amplitudes(d: dict) -> list[Interval]:
+    return [Interval(f"disturbances.{n}.amplitude", 0.5 * float(d["disturbances"][n]["amplitude"]),
+                     1.5 * float(d["disturbances"][n]["amplitude"])) for n in d["disturbances"]]
+
+
+def _delay(d: dict) -> list[Interval]:
+    delay = int(d["simulation"]["input_delay_periods"])
+    return [Interval("simulation.input_delay_periods", delay, delay + 1, integer=True)]
+
+
+UNCERTAINTIES: tuple[Uncertainty, ...] = (
+    Uncertainty("friction", True, _box("plant.viscous_friction_n_s_per_m", 0, _mass)),
+    Uncertainty("bulk_modulus", True, _box("plant.bulk_modulus_pa", 1, _mass)),
+    Uncertainty("leakage", True, _box("plant.internal_leakage_m3_per_s_pa", 2, _mass_per_bulk)),
+    Uncertainty("valve_gain", True, _box("plant.valve_gain_kq", 3, _mass_per_bulk)),
+    Uncertainty("mass", False, _relative("plant.mass_kg", ("plant", "mass_kg"), 0.8, 1.2)),
+    Uncertainty("spool", True,
+                _relative("plant.valve.spool_natural_frequency_rad_s",
+                          ("plant", "valve", "spool_natural_frequency_rad_s"), 0.5, 1.5),
+                fixed=lambda d: {"plant.valve.spool_dynamics": True}),
+    Uncertainty("noise", True,
+                _relative("plant.position_noise.power_m2_s", ("plant", "position_noise", "power_m2_s"), 0.5, 1.5),
+                fixed=lambda d: {"plant.position_noise.enabled": True}, seed_key="plant.position_noise.seed"),
+    Uncertainty("disturbance", True, _disturbance_amplitudes,
+                phases=lambda d: [f"disturbances.{n}.phase_rad" for n in d["disturbances"]]),
+    Uncertainty("period", False,
+                _relative("simulation.controller_period_s", ("simulation", "controller_period_s"), 0.5, 1.5)),
+    Uncertainty("delay", False, _delay),
+)
+NAMES = tuple(u.name for u in UNCERTAINTIES)
+DEFAULT_VARY = tuple(u.name for u in UNCERTAINTIES if u.default)
+
+
+@dataclass(frozen=True)
+class PlantSet:
+    """What a Monte Carlo set is: a scenario (its text, so a remote worker needs no file), the overrides on
+    it, the quantities drawn, the margin and the seed. Sample i is a function of this and i alone."""
+
+    text: str
+    name: str
+    overrides: tuple  # ((dotted_key, value), ...)
+    vary: tuple
+    margin: float
+    seed: int
+
+    @classmethod
+    def of_scenario(cls, path: Path, overrides: dict, *, vary: Sequence[str], margin: float, seed: int) -> "PlantSet":
+        """The set on a scenario file, its every value written out (a controller with base = "C1" too), so a
+        sample or a tuning trial can override any key. Raises ConfigError if the file does not load."""
+        text = toml_document(load_case(path).to_dict(), f"{path}, every value written out")
+        return cls(text=text, name=str(path), overrides=tuple(overrides.items()), vary=tuple(vary), margin=margin,
+                   seed=seed)
+
+    def base(self) -> _core.CaseConfig:
+        return load_case_text(self.text, self.name, dict(self.overrides))
+
+    def draws(self, i: int, d: Optional[dict] = None) -> dict:
+        """The drawn values of sample i: {dotted_key: value}."""
+        d = d if d is not None else self.base().to_dict()
+        out: dict = {}
+        for j, u in enumerate(UNCERTAINTIES):
+            if u.name in self.vary:
+                out.update(u.draw(np.random.default_rng([self.seed, i, j]), d, self.margin))
+        return out
+
+    def sample(self, i: int, d: Optional[dict] = None) -> tuple[dict, _core.CaseConfig]:
+        drawn = self.draws(i, d)
+        overrides = dict(self.overrides)
+        if "simulation.controller_period_s" in drawn:  # the plant keeps its integration step
+            base = self.base()
+            overrides.update(loop_overrides(base, drawn["simulation.controller_period_s"]))
+        return drawn, load_case_text(self.text, self.name, {**overrides, **drawn})
+
+
+def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
+    """Refuses, before any run, a set whose widened intervals leave what is physical: every interval's ends
+    must load and validate as the scenario's values. Returns the base scenario."""
+    try:
+        base = plants.base()
+    except _core.ConfigError as exc:
+        raise MonteCarloError(f"{plants.name}: {exc}") from None
+    unknown = [v for v in plants.vary if v not in NAMES]
+    if unknown:
+        raise MonteCarloError(f"--vary {unknown[0]}: no such quantity (known: {', '.join(NAMES)})")
+    if not (plants.margin >= 0 and math.isfinite(plants.margin)):
+        raise MonteCarloError(f"--margin {plants.margin}: must be a finite number >= 0")
+    d = base.to_dict()
+    for u in UNCERTAINTIES:
+        if u.name not in plants.vary:
+            continue
+        for iv in u.intervals(d):
+            lo, hi = iv.widened(0.0 if iv.integer else plants.margin)
+            if not lo > 0 and iv.key != "simulation.input_delay_periods":
+                raise MonteCarloError(
+                    f"--margin {plants.margin:g} makes {u.name} non-physical: {iv.key} would reach {lo:.4g} "
+                    f"(from [{iv.lo:.4g}, {iv.hi:.4g}]); it must stay > 0")
+            for end in (lo, hi):
+                value = int(end) if iv.integer else end
+                try:
+                    overrides = {**dict(plants.overrides), **u.fixed(d), iv.key: value}
+                    if iv.key == "simulation.controller_period_s":
+                        overrides.update(loop_overrides(base, value))
+                    load_case_text(plants.text, plants.name, overrides)
+                except _core.ConfigError as exc:
+                    issue = exc.issues[0]
+                    raise MonteCarloError(f"--margin {plants.margin:g} makes {u.name} non-physical: {iv.key} = "
+                                          f"{value:.4g}: {issue[1]}: {issue[2]}") from None
+    return base

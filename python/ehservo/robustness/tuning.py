@@ -1,0 +1,188 @@
+"""Gains by Optuna: ``ehservo tune``.
+
+Optuna's TPE sampler (seeded) searches one controller's gains, each within the range below, for the least
+objective over a fixed Monte Carlo set of plants (``plants.PlantSet``: the same plants for every trial and,
+with the same seed, for every controller, so a PID tuned this way meets PPNARC on equal terms), at the
+period and delay asked for. A trial's plants run as Dask tasks (``runner.run_plants``); trials follow one
+another, so with one seed the study is the same on any number of workers.
+
+Objective: the 95th percentile over the plants of J = max |e| of a run that is clean and holds |u| at or
+beyond the valve's rated input for at most ``max_saturated_share`` of its samples, and J = PENALTY_M for any
+other run, plus PENALTY_M times the share of such runs (so a trial with many bad runs still ranks by how
+many). PENALTY_M = 0.1 m is five times the trajectory's amplitude: no tracking error comes near it.
+
+Search ranges (log-uniform unless said):
+
+    PPNARC family (ppnarc)  k1, k2, k3 in [2, 400]; eta2_s, eta3_s in [h, 50 h]; robust.sigma1_m2_s3 in
+                            [1e-6, 1]; robust.sigma2_m2_s5 in [1, 1e7]; rate_theta × [1e-3, 10] (when it
+                            adapts); network.rate_w1, rate_w2 × [1e-2, 10] (when it has networks)
+    PID (pid)               kp_per_m in [10, 3000]; ki_per_m_s in [1, 1e5]; kd_s_per_m in [1e-3, 10];
+                            kv_s_per_m uniform in [0, 30]
+
+A study in SQLite storage resumes where it stopped: the trials it holds count toward --trials. (The
+sampler's random state is not stored, so a resumed study's later suggestions differ from an unbroken one's.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Sequence, TextIO
+
+import numpy as np
+
+from ehservo.robustness.plants import PlantSet
+from ehservo.robustness.runner import run_plants
+
+PENALTY_M = 0.1
+DEFAULT_MAX_SATURATED_SHARE = 0.01
+TUNABLE_TYPES = ("ppnarc", "pid")
+
+
+class TuningError(ValueError):
+    """Bad tuning input, found before any trial."""
+
+
+@dataclass(frozen=True)
+class Gain:
+    """One searched value: the key under controllers.<KEY>., its range, and whether it scales a vector."""
+
+    key: str
+    low: float
+    high: float
+    log: bool = True
+    scales: Optional[list] = None  # the vector it multiplies (rate_theta, rate_w1, rate_w2)
+
+    def value(self, x: float):
+        return [float(v) * x for v in self.scales] if self.scales is not None else x
+
+
+def search_space(spec: dict, period_s: float) -> list[Gain]:
+    """The gains of one controller (its to_dict() entry) and their ranges, at controller period period_s."""
+    kind = spec["type"]
+    if kind == "pid":
+        return [Gain("kp_per_m", 10.0, 3000.0), Gain("ki_per_m_s", 1.0, 1e5), Gain("kd_s_per_m", 1e-3, 10.0),
+                Gain("kv_s_per_m", 0.0, 30.0, log=False)]
+    if kind != "ppnarc":
+        raise TuningError(f"controller type {kind!r} cannot be tuned (tunable: {', '.join(TUNABLE_TYPES)})")
+    gains = [Gain("k1", 2.0, 400.0), Gain("k2", 2.0, 400.0), Gain("k3", 2.0, 400.0),
+             Gain("eta2_s", period_s, 50 * period_s), Gain("eta3_s", period_s, 50 * period_s),
+             Gain("robust.sigma1_m2_s3", 1e-6, 1.0), Gain("robust.sigma2_m2_s5", 1.0, 1e7)]
+    if spec["adaptation"]:
+        gains.append(Gain("rate_theta", 1e-3, 10.0, scales=list(spec["rate_theta"])))
+    if spec["networks"]:
+        gains += [Gain("network.rate_w1", 1e-2, 10.0, scales=list(spec["network"]["rate_w1"])),
+                  Gain("network.rate_w2", 1e-2, 10.0, scales=list(spec["network"]["rate_w2"]))]
+    return gains
+
+
+def objective_of(rows: Sequence[dict], max_saturated_share: float) -> float:
+    """The objective of one trial's runs (the module docstring)."""
+    bad = [not r["clean"] or r["saturated_share"] > max_saturated_share or r["max_abs_e"] is None for r in rows]
+    j = np.array([PENALTY_M if b else r["max_abs_e"] for r, b in zip(rows, bad)])
+    return float(np.quantile(j, 0.95, method="inverted_cdf")) + PENALTY_M * float(np.mean(bad))
+
+
+@dataclass
+class TuningResult:
+    controller: str
+    overrides: dict  # the tuned gains (and the loop) as scenario overrides
+    best_value: float
+    start_value: float  # the objective of the scenario's own gains
+    trials: list  # (number, value, params) of every finished trial
+    study: object
+
+
+def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, seed: int, *,
+         max_saturated_share: float = DEFAULT_MAX_SATURATED_SHARE, storage: Optional[str] = None,
+         study_name: Optional[str] = None, progress: Optional[Callable[[int, float, float], None]] = None,
+         ) -> TuningResult:
+    """Runs the study (see the module docstring). `plants` already holds the loop's overrides."""
+    import optuna
+
+    base = plants.base()
+    spec = base.to_dict()["controllers"][controller]
+    period = base.to_dict()["simulation"]["controller_period_s"]
+    space = search_space(spec, period)
+
+    def evaluate(overrides: dict) -> float:
+        trial_plants = dataclasses.replace(plants, overrides=plants.overrides + tuple(overrides.items()))
+        return objective_of(run_plants(client, trial_plants, n_plants, [controller]), max_saturated_share)
+
+    def gains_of(params: dict) -> dict:
+        return {f"controllers.{controller}.{g.key}": g.value(params[g.key]) for g in space}
+
+    def objective(trial) -> float:
+        params = {g.key: trial.suggest_float(g.key, g.low, g.high, log=g.log) for g in space}
+        return evaluate(gains_of(params))
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed),
+                                storage=storage, study_name=study_name or f"{base.name}-{controller}",
+                                load_if_exists=storage is not None)
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    start = evaluate({})
+    callbacks = []
+    if progress is not None:
+        callbacks.append(lambda s, t: progress(t.number + 1, t.value if t.value is not None else math.nan,
+                                               s.best_value))
+    remaining = max(0, trials - len(done))
+    if remaining:
+        study.optimize(objective, n_trials=remaining, callbacks=callbacks)
+    best = study.best_trial
+    history = [(t.number, t.value, dict(t.params)) for t in study.trials
+               if t.state == optuna.trial.TrialState.COMPLETE]
+    return TuningResult(controller=controller, overrides=gains_of(best.params), best_value=float(best.value),
+                        start_value=start, trials=history, study=study)
+
+
+def write_trials_csv(path: Path, result: TuningResult) -> None:
+    names = sorted({k for _, _, p in result.trials for k in p})
+    with open(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write(",".join(["trial", "objective_m", *names]) + "\n")
+        for number, value, params in result.trials:
+            f.write(",".join([str(number), repr(value), *(repr(params.get(n, "")) for n in names)]) + "\n")
+
+
+def write_plots(out_dir: Path, result: TuningResult) -> list[Path]:
+    """Optuna's optimisation history and parameter importances (PED-ANOVA, no scikit-learn needed)."""
+    import warnings
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.visualization.matplotlib import plot_optimization_history, plot_param_importances
+
+    written = []
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        # Optuna marks its matplotlib plots and PED-ANOVA experimental: nothing a user here can act on.
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        plots = [("history.png", lambda: plot_optimization_history(result.study))]
+        if len(result.trials) >= 2:
+            plots.append(("importance.png", lambda: plot_param_importances(
+                result.study, evaluator=optuna.importance.PedAnovaImportanceEvaluator())))
+        for name, plot in plots:
+            ax = plot()
+            ax.figure.set_size_inches(7.5, 4.0)
+            ax.figure.tight_layout()
+            ax.figure.savefig(out_dir / name, dpi=120)
+            plt.close(ax.figure)
+            written.append(out_dir / name)
+    return written
+
+
+def summary_markdown(title: str, setup: Sequence[str], result: TuningResult) -> str:
+    lines = [f"# {title}", "", *[f"- {s}" for s in setup], "",
+             f"Objective (95th percentile of max |e| over the plants, a bad run counting {PENALTY_M} m, plus "
+             f"{PENALTY_M} m × the share of bad runs): the scenario's own gains {result.start_value:.4g}, tuned "
+             f"{result.best_value:.4g} after {len(result.trials)} trials.", "", "| gain | tuned |", "|---|---:|"]
+    for key, value in result.overrides.items():
+        shown = ", ".join(f"{v:.4g}" for v in value) if isinstance(value, list) else f"{value:.4g}"
+        lines.append(f"| `{key}` | {shown} |")
+    lines += ["", "![history](history.png)"] + (["", "![importance](importance.png)"] if len(result.trials) >= 2
+                                                  else [])
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,173 @@
+"""Monte Carlo: the C++ batch runner, the plants drawn from (seed, i) alone, the same table on 1 and 2 Dask
+workers, `ehservo montecarlo` end to end, and every bad input refused before a run."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+import ehservo
+from ehservo import _core, cli
+from ehservo.cluster import dask_client
+from ehservo.robustness import plants as mc
+from ehservo.robustness.report import read_parquet, statistics
+from ehservo.robustness.runner import run_chunk, run_plants
+
+CASE2 = ehservo.case_path(2)
+# Short runs at 1 kHz keep the suite quick; the metrics window is the last 2 s.
+FAST = {"simulation.duration_s": 4.0, "metrics.window_s": 2.0, "simulation.controller_period_s": 1e-3,
+        "simulation.plant_substeps": 10}
+KEYS = ["C3", "PID"]
+
+
+def plant_set(seed=7, vary=mc.DEFAULT_VARY, margin=0.1, overrides=FAST) -> mc.PlantSet:
+    return mc.PlantSet.of_scenario(CASE2, overrides, vary=vary, margin=margin, seed=seed)
+
+
+# -- the batch runner --------------------------------------------------------------------------------------------
+
+def test_run_batch_gives_what_simulate_gives_whatever_the_threads():
+    configs = [ehservo.load_case(2, {**FAST, "plant.mass_kg": m}) for m in (90.0, 100.0, 110.0)]
+    one = _core.run_batch(configs, ["C1", "C3", "PID"], 1)
+    two = _core.run_batch(configs, ["C1", "C3", "PID"], 2)
+    assert one == two
+    for config, row in zip(configs, one):
+        for key in ("C1", "C3", "PID"):
+            assert row[key] == ehservo.simulate(config, key, trace=False).metrics
+
+
+def test_run_batch_refuses_bad_arguments():
+    config = ehservo.load_case(2, FAST)
+    with pytest.raises(KeyError, match="no controller 'C9'"):
+        _core.run_batch([config], ["C9"], 1)
+    with pytest.raises(ValueError, match="threads must be at least 1"):
+        _core.run_batch([config], ["C1"], 0)
+    with pytest.raises(ValueError, match="no controller to run"):
+        _core.run_batch([config], [], 1)
+
+
+# -- the plants ----------------------------------------------------------------------------------------------------
+
+def test_a_sample_depends_on_seed_and_index_alone():
+    plants = plant_set()
+    assert plants.draws(5) == plants.draws(5)
+    assert plants.draws(5) != plants.draws(6)
+    assert plant_set(seed=8).draws(5) != plants.draws(5)
+    # One more quantity drawn changes none of the others.
+    with_mass = plant_set(vary=mc.DEFAULT_VARY + ("mass",)).draws(5)
+    assert {k: v for k, v in with_mass.items() if k != "plant.mass_kg"} == plants.draws(5)
+    assert "plant.mass_kg" in with_mass
+
+
+def test_every_draw_lies_in_its_widened_interval():
+    plants = plant_set(vary=mc.NAMES, margin=0.2)
+    d = plants.base().to_dict()
+    bounds = {iv.key: iv.widened(0.0 if iv.integer else 0.2) for u in mc.UNCERTAINTIES for iv in u.intervals(d)}
+    m, beta = d["plant"]["mass_kg"], d["plant"]["bulk_modulus_pa"]
+    lo, hi = bounds["plant.viscous_friction_n_s_per_m"]
+    box = d["parameter_box"]
+    assert (lo, hi) == pytest.approx((m * box["theta_min"][0] - 0.2 * m * (box["theta_max"][0] - box["theta_min"][0]),
+                                      m * box["theta_max"][0] + 0.2 * m * (box["theta_max"][0] - box["theta_min"][0])))
+    assert bounds["plant.valve_gain_kq"][0] < m * box["theta_min"][3] / beta < bounds["plant.valve_gain_kq"][1]
+    for i in range(40):
+        drawn = plants.draws(i, d)
+        for key, (lo, hi) in bounds.items():
+            assert lo <= drawn[key] <= hi, key
+        assert drawn["plant.valve.spool_dynamics"] is True and drawn["plant.position_noise.enabled"] is True
+        assert all(0 <= drawn[f"disturbances.{n}.phase_rad"] < 2 * math.pi for n in d["disturbances"])
+        assert drawn["simulation.input_delay_periods"] in (0, 1)
+
+
+def test_a_drawn_period_keeps_the_plants_step():
+    plants = plant_set(vary=("period",))
+    drawn, config = plants.sample(3)
+    sim = config.to_dict()["simulation"]
+    assert sim["controller_period_s"] == drawn["simulation.controller_period_s"]
+    assert sim["controller_period_s"] / sim["plant_substeps"] <= 1e-4 * (1 + 1e-9)
+
+
+# -- the engine ------------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tables():
+    plants = plant_set()
+    n = 20  # two chunks: 16 and 4
+    with dask_client(workers=1) as client:
+        one = run_plants(client, plants, n, KEYS)
+    with dask_client(workers=2) as client:
+        two = run_plants(client, plants, n, KEYS)
+    return plants, n, one, two
+
+
+def test_the_same_seed_gives_the_same_table_on_1_and_2_workers(tables):
+    plants, n, one, two = tables
+    assert one == two
+    assert [(r["sample"], r["controller"]) for r in one] == [(i, k) for i in range(n) for k in KEYS]
+    # and the same as one chunk of everything, in this process: the chunking does not enter
+    assert run_chunk(plants, list(range(n)), KEYS) == one
+
+
+def test_the_plants_differ_and_the_table_says_how_they_ran(tables):
+    _, n, one, _ = tables
+    assert len({r["plant.bulk_modulus_pa"] for r in one}) == n
+    for r in one:
+        assert isinstance(r["clean"], bool) and isinstance(r["diverged"], bool)
+        assert r["diverged"] or r["max_abs_e"] > 0
+        assert 0.0 <= r["saturated_share"] <= 1.0
+    stats = statistics(one, KEYS)
+    assert [s["runs"] for s in stats] == [n, n]
+    for s in stats:
+        assert s["median_max_abs_e"] <= s["p95_max_abs_e"] <= s["worst_max_abs_e"]
+
+
+# -- the command ---------------------------------------------------------------------------------------------------
+
+def _fast_set() -> list[str]:
+    return [arg for key, value in FAST.items() for arg in ("--set", f"{key}={value!r}")]
+
+
+def test_montecarlo_command_writes_the_table_summary_and_figures(tmp_path, capsys):
+    out = tmp_path / "mc"
+    code = cli.main(["montecarlo", "2", "--samples", "6", "--seed", "3", "--controller", "C3", "--controller", "PID",
+                     "--workers", "2", *_fast_set(), "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert sorted(p.name for p in out.iterdir()) == ["max_error.png", "runs.parquet", "summary.md", "worst_C3.png",
+                                                      "worst_PID.png"]
+    rows = read_parquet(out / "runs.parquet")
+    assert len(rows) == 12
+    assert rows == run_chunk(plant_set(seed=3), list(range(6)), KEYS)
+    summary = (out / "summary.md").read_text(encoding="utf-8")
+    assert "| C3 (PPARC) | 6 |" in summary and "seed 3" in summary
+    assert "runs/s" in captured.err or "runs" in captured.err  # the progress bar went to stderr
+
+
+MC_BAD = [
+    (["--samples", "0"], "--samples must be >= 1, got 0"),
+    (["--samples", "-3"], "--samples must be >= 1"),
+    (["--samples", "4", "--vary", "friction,temperature"], "--vary temperature: no such quantity"),
+    (["--samples", "4", "--vary", ","], "--vary: names no quantity"),
+    (["--samples", "4", "--margin", "3"], "makes bulk_modulus non-physical"),
+    (["--samples", "4", "--vary", "spool", "--margin", "1"], "makes spool non-physical"),
+    (["--samples", "4", "--margin", "nan"], "--margin nan: must be a finite number >= 0"),
+    (["--samples", "4", "--controller", "C9"], "no controller 'C9'"),
+    (["--samples", "4", "--workers", "0"], "--workers must be >= 1"),
+    (["--samples", "4", "--scheduler", "tcp://127.0.0.1:9"], "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),
+    (["--samples", "4", "--set", "plant.mass_kg=-1.0"], "plant.mass_kg"),
+]
+
+
+@pytest.mark.parametrize("extra, message", MC_BAD, ids=[" ".join(a) for a, _ in MC_BAD])
+def test_montecarlo_bad_input_is_refused_before_any_run(tmp_path, capsys, extra, message):
+    out = tmp_path / "out"
+    code = cli.main(["montecarlo", "2", *extra, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_montecarlo_missing_scenario(tmp_path, capsys):
+    assert cli.main(["montecarlo", str(tmp_path / "none.toml"), "--samples", "2", "--out", str(tmp_path / "o")]) == 2
+    assert "scenario file not found" in capsys.readouterr().err

@@ -1,0 +1,141 @@
+"""ehservo tune: the objective, a small study end to end whose tuned file runs through simulate, a study
+resumed from SQLite, and bad input refused before any trial."""
+
+from __future__ import annotations
+
+import csv
+import json
+import tomllib
+
+import pytest
+
+import ehservo
+from ehservo import cli
+from ehservo.robustness import tuning
+
+FAST = ["--set", "simulation.duration_s=4.0", "--set", "metrics.window_s=2.0"]
+
+
+def test_the_objective_penalises_bad_runs_and_counts_them():
+    good = [{"clean": True, "saturated_share": 0.0, "max_abs_e": 1e-4 * (i + 1)} for i in range(20)]
+    assert tuning.objective_of(good, 0.01) == pytest.approx(1.9e-3)  # the 19th of 20: the 95th percentile
+    unclean = good[:19] + [{"clean": False, "saturated_share": 0.0, "max_abs_e": 1e-5}]
+    saturated = good[:19] + [{"clean": True, "saturated_share": 0.5, "max_abs_e": 1e-5}]
+    for rows in (unclean, saturated):
+        assert tuning.objective_of(rows, 0.01) == pytest.approx(1.9e-3 + tuning.PENALTY_M / 20)
+    many = [{"clean": False, "saturated_share": 0.0, "max_abs_e": 1e-5}] * 10 + good[:10]
+    assert tuning.objective_of(many, 0.01) == pytest.approx(tuning.PENALTY_M * 1.5)
+
+
+def test_the_search_space_follows_the_controller():
+    config = ehservo.load_case(2)
+    spec = config.to_dict()["controllers"]
+    keys = lambda k: [g.key for g in tuning.search_space(spec[k], 1e-3)]  # noqa: E731
+    assert "network.rate_w1" in keys("C1") and "rate_theta" in keys("C1")
+    assert "network.rate_w1" not in keys("C3") and "rate_theta" in keys("C3")
+    assert "rate_theta" not in keys("C4")  # PPRC does not adapt
+    assert keys("PID") == ["kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m"]
+    eta = next(g for g in tuning.search_space(spec["C1"], 1e-3) if g.key == "eta2_s")
+    assert (eta.low, eta.high) == (1e-3, 5e-2)
+    with pytest.raises(tuning.TuningError, match="'arc_eso_nn' cannot be tuned"):
+        tuning.search_space(spec["C2"], 1e-3)
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune")
+    db = out / "study.db"
+    code = cli.main(["tune", "2", "--controller", "C3", "--period", "1e-3", "--delay", "1", "--trials", "3",
+                     "--plants", "4", "--seed", "5", "--workers", "2", "--storage", f"sqlite:///{db}", *FAST,
+                     "--out", str(out)])
+    return code, out, db
+
+
+def test_tune_writes_the_tuned_scenario_trials_and_plots(tuned):
+    code, out, _ = tuned
+    assert code == 0
+    assert {"tuned.toml", "trials.csv", "history.png", "importance.png", "summary.md"} <= {p.name for p in out.iterdir()}
+    with open(out / "trials.csv", encoding="utf-8") as f:
+        trials = list(csv.DictReader(f))
+    assert len(trials) == 3 and all(float(t["objective_m"]) > 0 for t in trials)
+    doc = tomllib.loads((out / "tuned.toml").read_text(encoding="utf-8"))
+    assert doc["simulation"]["controller_period_s"] == 1e-3 and doc["simulation"]["input_delay_periods"] == 1
+    assert doc["simulation"]["plant_substeps"] == 10  # the plant keeps Case 2's 100 µs step
+    best = min(trials, key=lambda t: float(t["objective_m"]))
+    assert doc["controllers"]["C3"]["k1"] == pytest.approx(float(best["k1"]))
+    assert doc["controllers"]["C3"]["robust"]["sigma1_m2_s3"] == pytest.approx(float(best["robust.sigma1_m2_s3"]))
+    assert "tuned" in (out / "summary.md").read_text(encoding="utf-8")
+
+
+def test_the_tuned_file_round_trips_through_simulate(tuned, tmp_path, capsys):
+    _, out, _ = tuned
+    config = ehservo.load_case(str(out / "tuned.toml"))
+    assert config.controller_keys == ehservo.load_case(2).controller_keys
+    assert cli.main(["simulate", str(out / "tuned.toml"), "--controller", "C3", "--no-trace",
+                     "--out", str(tmp_path / "sim")]) == 0
+    capsys.readouterr()
+    record = json.loads((tmp_path / "sim" / "case2.json").read_text(encoding="utf-8"))["controllers"]["C3"]
+    assert record == {"label": "PPARC", **{k: record[k] for k in record if k != "label"}}
+    assert record["max_abs_e"] == ehservo.simulate(config, "C3", trace=False).metrics["max_abs_e"]
+
+
+def test_a_study_resumes_from_its_storage(tuned, tmp_path, capsys):
+    _, _, db = tuned
+    out = tmp_path / "more"
+    assert cli.main(["tune", "2", "--controller", "C3", "--period", "1e-3", "--delay", "1", "--trials", "4",
+                     "--plants", "4", "--seed", "5", "--workers", "1", "--storage", f"sqlite:///{db}", *FAST,
+                     "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("  trial ") == 1  # three were stored: one more to reach four
+    with open(out / "trials.csv", encoding="utf-8") as f:
+        assert len(list(csv.DictReader(f))) == 4
+
+
+TUNE_BAD = [
+    (["--trials", "0"], "--trials must be >= 1, got 0"),
+    (["--plants", "0"], "--plants must be >= 1"),
+    (["--period", "0"], "--period must be > 0 s"),
+    (["--delay", "-1"], "--delay must be >= 0"),
+    (["--delay", "99"], "simulation.input_delay_periods"),
+    (["--max-saturated", "2"], "--max-saturated must lie in [0, 1]"),
+    (["--storage", "postgres://x"], "expected sqlite:///FILE.db"),
+    (["--controller", "C2"], "--controller C2: controller type 'arc_eso_nn' cannot be tuned"),
+    (["--controller", "C9"], "no controller 'C9'"),
+    (["--vary", "colour"], "--vary colour: no such quantity"),
+    (["--scheduler", "tcp://127.0.0.1:9"], "cannot reach the Dask scheduler"),
+]
+
+
+@pytest.mark.parametrize("extra, message", TUNE_BAD, ids=[" ".join(a) for a, _ in TUNE_BAD])
+def test_tune_bad_input_is_refused_before_any_trial(tmp_path, capsys, extra, message):
+    argv = {"--controller": "C1", "--period": "1e-3", "--trials": "2"}
+    flags = [a for a in extra if a.startswith("--")]
+    base = [x for k, v in argv.items() if k not in flags for x in (k, v)]
+    out = tmp_path / "out"
+    assert cli.main(["tune", "2", *base, *extra, "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(_flat(v, key + ".") if isinstance(v, dict) else {key: v.tolist() if hasattr(v, "tolist") else v})
+    return out
+
+
+@pytest.mark.parametrize("key", ["C1", "C3", "PID"])
+def test_the_shipped_tuned_files_are_case2_in_the_canopen_loop_with_only_the_gains_changed(key):
+    from ehservo import study
+    from ehservo.scenarios import loop_overrides
+
+    path = study.tuned_scenario(2, key)
+    tuned = _flat(ehservo.load_case(str(path)).to_dict())
+    base = ehservo.load_case(2, study.ROBUSTNESS_OVERRIDES)
+    expected = _flat(ehservo.load_case(2, {**study.ROBUSTNESS_OVERRIDES,
+                                           **loop_overrides(base, *study.CANOPEN_LOOP)}).to_dict())
+    changed = {k for k in tuned if tuned[k] != expected[k]}
+    space = {f"controllers.{key}.{g.key}" for g in tuning.search_space(base.to_dict()["controllers"][key], 1e-3)}
+    assert changed and changed <= space
+    assert tuned.keys() == expected.keys()
