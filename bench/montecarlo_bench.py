@@ -1,8 +1,10 @@
 """Monte Carlo throughput (part of `make bench`): runs per second per core, Dask's overhead against the bare
 C++ thread pool, and the scaling from 1 to 2 workers.
 
-All on the same RUNS plants of Case 2 (10 s at 10 kHz, PPNARC, metrics only; `ehservo.robustness.plants`'
-default distributions, seed 1), each figure the median of REPEATS in this run:
+All on the same RUNS plants of Case 2 (10 s at 10 kHz, PPNARC, metrics only; θ's physical parameters and the
+disturbances drawn as `ehservo.robustness.plants` documents, seed 1: plants on which every run is clean and
+lasts its full 10 s, since a diverging run stops early and would flatter the rate), each figure the median of
+REPEATS in this run:
 
 * single run: one `ehservo.simulate(config, "C1", trace=False)` at a time, in this process;
 * bare pool: `_core.run_batch` over all the plants on 1 and on 2 threads (the GIL released);
@@ -28,12 +30,13 @@ from pathlib import Path
 import ehservo
 from ehservo import _core
 from ehservo.cluster import dask_client
-from ehservo.robustness.plants import DEFAULT_MARGIN, DEFAULT_VARY, PlantSet
+from ehservo.robustness.plants import DEFAULT_MARGIN, PlantSet
 from ehservo.robustness.runner import run_plants
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = 1000
 REPEATS = 3
+FULL_LENGTH_VARY = ("friction", "bulk_modulus", "leakage", "valve_gain", "disturbance")
 
 
 def timed(fn, repeats: int) -> float:
@@ -52,11 +55,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     runs, repeats = (16, 1) if args.quick else (RUNS, REPEATS)
     path = ehservo.case_path(2)
-    plants = PlantSet.of_scenario(path, {}, vary=DEFAULT_VARY, margin=DEFAULT_MARGIN, seed=1)
+    plants = PlantSet.of_scenario(path, {}, vary=FULL_LENGTH_VARY, margin=DEFAULT_MARGIN, seed=1)
     d = plants.base().to_dict()
     configs = [plants.sample(i, d)[1] for i in range(runs)]
     cores = min(2, os.cpu_count() or 1)
-    r = {"runs": runs, "repeats": repeats, "cores": cores, "quick": args.quick}
+    r: dict = {"runs": runs, "repeats": repeats, "cores": cores, "quick": args.quick}
+    r["runs_diverged"] = sum(row["C1"]["diverged"] for row in _core.run_batch(configs, ["C1"], cores))
     single = timed(lambda: [_core.simulate(c, "C1", trace=False) for c in configs], repeats)
     r["single_run_s"] = single / runs
     r["single_runs_per_s"] = runs / single
@@ -88,8 +92,8 @@ def main(argv=None) -> int:
 def markdown(r: dict) -> str:
     c = r["cores"]
     lines = ["# Monte Carlo throughput", "",
-             f"{r['runs']} plants of Case 2 (10 s at 10 kHz, PPNARC, metrics only), median of {r['repeats']}. "
-             "Rerun: `make bench` or `python bench/montecarlo_bench.py`.", "",
+             f"{r['runs']} plants of Case 2 (10 s at 10 kHz, PPNARC, metrics only; {r['runs_diverged']} diverged), "
+             f"median of {r['repeats']}. Rerun: `make bench` or `python bench/montecarlo_bench.py`.", "",
              "| how | runs/s |", "|---|---:|",
              f"| one simulate() at a time | {r['single_runs_per_s']:.1f} |",
              f"| bare C++ pool, 1 thread | {r['bare_1_threads_runs_per_s']:.1f} |",

@@ -38,6 +38,10 @@ struct DictWriter {
     else
       out[key] = value;
   }
+  template <class T>
+  void optional(const char* key, T& value) {
+    (*this)(key, value);
+  }
   template <class S>
   void section(const char* key, S& value) {
     DictWriter sub;

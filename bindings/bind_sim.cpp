@@ -155,6 +155,7 @@ void bind_sim(py::module_& m) {
         std::vector<std::vector<const ControllerSpec*>> specs;
         scenarios.reserve(configs.size());
         for (const CaseConfig* c : configs) {
+          if (!c) throw py::type_error("configs must hold CaseConfig objects, not None");
           scenarios.push_back(*c);
           scenarios.back().simulation.trace = false;
         }
@@ -182,10 +183,13 @@ void bind_sim(py::module_& m) {
         }
         return out;
       },
-      py::arg("configs"), py::arg("controllers"), py::arg("threads") = 1,
+      py::arg("configs").none(false), py::arg("controllers"), py::arg("threads") = 1,
       "Runs every controller of `controllers` on every scenario of `configs`, metrics only (no trace), on "
-      "`threads` threads with the GIL released. Returns one {controller: metrics} per scenario, in order: "
-      "the same whatever the number of threads.");
+      "`threads` threads (at most one per run, and 256) with the GIL released. Returns one {controller: "
+      "metrics} per scenario, in order: the same whatever the number of threads.");
+
+  m.def("available_memory_bytes", &available_memory_bytes,
+        "What this process can still allocate (MemAvailable, or its cgroup's limit if lower); 0 if unknown.");
 
   m.def(
       "trace_refusal",

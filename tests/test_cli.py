@@ -234,9 +234,26 @@ def test_no_trace_writes_metrics_only(tmp_path, capsys):
     assert "No trace kept" in (out / "case2_summary.md").read_text(encoding="utf-8")
 
 
-def test_the_trace_figures_say_they_are_decimated():
+def test_the_trace_figures_say_they_are_decimated(monkeypatch, tmp_path):
     config = ehservo.load_case(2, {"simulation.duration_s": 6.0})
-    drawn = cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1", trace_every=10)}, "Case 2")
-    assert "one sample in 10, every 0.001 s; metrics from every sample" in drawn.caption
-    full = cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1")}, "Case 2")
-    assert full.caption == ""
+    titles = []
+    monkeypatch.setattr(cli.figures, "save_figure", lambda fig, path: titles.append(fig._suptitle.get_text()) or path)
+    cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1", trace_every=10)}, "Case 2").write_all(
+        tmp_path, "x")
+    assert titles and all("one sample in 10, every 0.001 s; metrics from every sample" in t for t in titles)
+    titles.clear()
+    cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1")}, "Case 2").write_all(tmp_path, "x")
+    assert titles and not any("one sample in" in t for t in titles)
+
+
+def test_a_diverged_row_off_the_decimation_grid_is_left_out_of_the_csv(tmp_path, capsys):
+    """Case 2 at 2 ms: C1 diverges at 0.018 s, sample 9, which one row in 7 does not keep."""
+    out = tmp_path / "div"
+    assert cli.main(["simulate", CASE2, "--controller", "C1", "--controller", "PID", "--trace-every", "7",
+                     "--set", "simulation.controller_period_s=2e-3", "--out", str(out)]) == 0
+    capsys.readouterr()
+    _, columns, data = read_csv(out / "case2_traces.csv")
+    e = data[:, columns.index("C1_e_m")]
+    last = int(np.flatnonzero(~np.isnan(e))[-1])
+    assert data[last, 0] == pytest.approx(0.014)  # sample 7, the last on the grid before sample 9
+    assert np.allclose(np.diff(data[:, 0]), 0.014)

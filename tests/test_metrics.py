@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import ehservo
+from ehservo import _core
 from ehservo.metrics import METRIC_KEYS
 from trace_metrics import rho_inf_of, settle_time, tracking_metrics
 
@@ -248,6 +249,8 @@ def test_bad_trace_options_are_refused():
 def test_a_trace_that_would_not_fit_is_refused_before_the_run():
     """1e9 samples (a day at 10 kHz) of 26 channels: 208 GB. Refused at once, naming the need and the way out;
     with no trace the same scenario would run (not done here: it is a day of simulated time)."""
+    if _core.available_memory_bytes() == 0:
+        pytest.skip("this machine does not say how much memory is available")
     config = ehservo.load_case(2, {"simulation.duration_s": 1e5})
     with pytest.raises(MemoryError) as refused:
         ehservo.simulate(config, "C1")

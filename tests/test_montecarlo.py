@@ -39,6 +39,9 @@ def test_run_batch_gives_what_simulate_gives_whatever_the_threads():
 
 def test_run_batch_refuses_bad_arguments():
     config = ehservo.load_case(2, FAST)
+    with pytest.raises(TypeError):
+        _core.run_batch([None], ["C1"], 1)
+    assert len(_core.run_batch([config], ["PID"], 10**6)) == 1  # at most one thread per run
     with pytest.raises(KeyError, match="no controller 'C9'"):
         _core.run_batch([config], ["C9"], 1)
     with pytest.raises(ValueError, match="threads must be at least 1"):
@@ -96,7 +99,7 @@ def tables():
     with dask_client(workers=1) as client:
         one = run_plants(client, plants, n, KEYS)
     with dask_client(workers=2) as client:
-        two = run_plants(client, plants, n, KEYS)
+        two = run_plants(client, plants, n, KEYS, threads=2)  # and two batch threads per task
     return plants, n, one, two
 
 
@@ -135,17 +138,19 @@ def test_montecarlo_command_writes_the_table_summary_and_figures(tmp_path, capsy
     assert code == 0, captured.err
     assert sorted(p.name for p in out.iterdir()) == ["max_error.png", "runs.parquet", "summary.md", "worst_C3.png",
                                                       "worst_PID.png"]
+    assert "plant.position_noise.seed" not in __import__("ehservo.robustness.report", fromlist=["x"]).drawn_keys(
+        read_parquet(out / "runs.parquet"))
     rows = read_parquet(out / "runs.parquet")
     assert len(rows) == 12
     assert rows == run_chunk(plant_set(seed=3), list(range(6)), KEYS)
     summary = (out / "summary.md").read_text(encoding="utf-8")
     assert "| C3 (PPARC) | 6 |" in summary and "seed 3" in summary
-    assert "runs/s" in captured.err or "runs" in captured.err  # the progress bar went to stderr
+    assert "12/12" in captured.err and "runs/s" in captured.err  # tqdm's bar, on stderr: done, and its rate
 
 
 MC_BAD = [
-    (["--samples", "0"], "--samples must be >= 1, got 0"),
-    (["--samples", "-3"], "--samples must be >= 1"),
+    (["--samples", "0"], "--samples must lie in [1, 10,000,000], got 0"),
+    (["--samples", "-3"], "--samples must lie in"),
     (["--samples", "4", "--vary", "friction,temperature"], "--vary temperature: no such quantity"),
     (["--samples", "4", "--vary", ","], "--vary: names no quantity"),
     (["--samples", "4", "--margin", "3"], "makes bulk_modulus non-physical"),
@@ -153,6 +158,9 @@ MC_BAD = [
     (["--samples", "4", "--margin", "nan"], "--margin nan: must be a finite number >= 0"),
     (["--samples", "4", "--controller", "C9"], "no controller 'C9'"),
     (["--samples", "4", "--workers", "0"], "--workers must be >= 1"),
+    (["--samples", "4", "--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["--samples", "4", "--threads", "0"], "--threads must lie in [1, 256]"),
+    (["--samples", "100000000"], "--samples must lie in [1, 10,000,000]"),
     (["--samples", "4", "--scheduler", "tcp://127.0.0.1:9"], "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),
     (["--samples", "4", "--set", "plant.mass_kg=-1.0"], "plant.mass_kg"),
 ]

@@ -17,13 +17,16 @@ FAST = ["--set", "simulation.duration_s=4.0", "--set", "metrics.window_s=2.0"]
 
 
 def test_the_objective_penalises_bad_runs_and_counts_them():
-    good = [{"clean": True, "saturated_share": 0.0, "max_abs_e": 1e-4 * (i + 1)} for i in range(20)]
+    good = [{"diverged": False, "saturated_share": 0.0, "max_abs_e": 1e-4 * (i + 1)} for i in range(20)]
     assert tuning.objective_of(good, 0.01) == pytest.approx(1.9e-3)  # the 19th of 20: the 95th percentile
-    unclean = good[:19] + [{"clean": False, "saturated_share": 0.0, "max_abs_e": 1e-5}]
-    saturated = good[:19] + [{"clean": True, "saturated_share": 0.5, "max_abs_e": 1e-5}]
-    for rows in (unclean, saturated):
+    diverged = good[:19] + [{"diverged": True, "saturated_share": 0.0, "max_abs_e": 1e-5}]
+    saturated = good[:19] + [{"diverged": False, "saturated_share": 0.5, "max_abs_e": 1e-5}]
+    for rows in (diverged, saturated):
         assert tuning.objective_of(rows, 0.01) == pytest.approx(1.9e-3 + tuning.PENALTY_M / 20)
-    many = [{"clean": False, "saturated_share": 0.0, "max_abs_e": 1e-5}] * 10 + good[:10]
+    # Within the allowance a run counts as it is, clipped (PID) or not: only the share decides.
+    brief = good[:19] + [{"diverged": False, "saturated_share": 0.005, "max_abs_e": 1e-5}]
+    assert tuning.objective_of(brief, 0.01) == pytest.approx(1.8e-3)  # it replaced the largest, 2e-3
+    many = [{"diverged": True, "saturated_share": 0.0, "max_abs_e": 1e-5}] * 10 + good[:10]
     assert tuning.objective_of(many, 0.01) == pytest.approx(tuning.PENALTY_M * 1.5)
 
 
@@ -41,14 +44,18 @@ def test_the_search_space_follows_the_controller():
         tuning.search_space(spec["C2"], 1e-3)
 
 
+def tune_c3(db, out, *, trials: int, workers: int, period: str = "1e-3") -> int:
+    """ehservo tune of Case 2's PPARC on 4 short plants, stored in `db`."""
+    return cli.main(["tune", "2", "--controller", "C3", "--period", period, "--delay", "1", "--trials", str(trials),
+                     "--plants", "4", "--seed", "5", "--workers", str(workers), "--storage", f"sqlite:///{db}",
+                     *FAST, "--out", str(out)])
+
+
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
     db = out / "study.db"
-    code = cli.main(["tune", "2", "--controller", "C3", "--period", "1e-3", "--delay", "1", "--trials", "3",
-                     "--plants", "4", "--seed", "5", "--workers", "2", "--storage", f"sqlite:///{db}", *FAST,
-                     "--out", str(out)])
-    return code, out, db
+    return tune_c3(db, out, trials=3, workers=2), out, db
 
 
 def test_tune_writes_the_tuned_scenario_trials_and_plots(tuned):
@@ -82,13 +89,19 @@ def test_the_tuned_file_round_trips_through_simulate(tuned, tmp_path, capsys):
 def test_a_study_resumes_from_its_storage(tuned, tmp_path, capsys):
     _, _, db = tuned
     out = tmp_path / "more"
-    assert cli.main(["tune", "2", "--controller", "C3", "--period", "1e-3", "--delay", "1", "--trials", "4",
-                     "--plants", "4", "--seed", "5", "--workers", "1", "--storage", f"sqlite:///{db}", *FAST,
-                     "--out", str(out)]) == 0
+    assert tune_c3(db, out, trials=4, workers=1) == 0
     printed = capsys.readouterr().out
     assert printed.count("  trial ") == 1  # three were stored: one more to reach four
     with open(out / "trials.csv", encoding="utf-8") as f:
         assert len(list(csv.DictReader(f))) == 4
+
+
+def test_a_study_stored_for_another_setup_is_refused(tuned, tmp_path, capsys):
+    _, _, db = tuned
+    out = tmp_path / "other"
+    assert tune_c3(db, out, trials=4, workers=1, period="2e-3") == 2
+    assert "was tuned on another setup" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
 
 
 TUNE_BAD = [
@@ -99,6 +112,8 @@ TUNE_BAD = [
     (["--delay", "99"], "simulation.input_delay_periods"),
     (["--max-saturated", "2"], "--max-saturated must lie in [0, 1]"),
     (["--storage", "postgres://x"], "expected sqlite:///FILE.db"),
+    (["--storage", "sqlite:///no/such/folder/x.db"], "folder no/such/folder does not exist"),
+    (["--seed", "-2"], "--seed must be >= 0"),
     (["--controller", "C2"], "--controller C2: controller type 'arc_eso_nn' cannot be tuned"),
     (["--controller", "C9"], "no controller 'C9'"),
     (["--vary", "colour"], "--vary colour: no such quantity"),

@@ -353,3 +353,13 @@ TEST_CASE("config: an override of a nonexistent key is an error") {
   CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kg", "-1.0"}}), "plant.mass_kg", "> 0");
   CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kg", "= ="}}), "plant.mass_kg", "not TOML");
 }
+
+TEST_CASE("config: the output options simulation.trace and trace_every may be left out, and then keep every sample") {
+  std::string text = case1_text();
+  text = replaced(text, "trace = true ", "# trace = true ");
+  text = replaced(text, "trace_every = 1 ", "# trace_every = 1 ");
+  const LoadResult r = load_case_text(text, "old.toml");
+  REQUIRE(r.issues.empty());
+  CHECK(r.config->simulation.trace);
+  CHECK(r.config->simulation.trace_every == 1);
+}

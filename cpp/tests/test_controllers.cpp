@@ -483,10 +483,10 @@ TEST_CASE("run_batch(): every run lands at its index, the same on 1 and 3 thread
     Trace trace;
     StreamingMetrics metrics;
     const RunMetrics alone = run_scenario(scenarios[i / 2], *specs[i / 2][i % 2], trace, metrics);
-    CHECK(one[i].metrics.max_abs_e == alone.max_abs_e);
-    CHECK(one[i].metrics.rms_e == alone.rms_e);
-    CHECK(three[i].metrics.max_abs_e == alone.max_abs_e);
-    CHECK(three[i].metrics.rms_u == alone.rms_u);
+    for (const BatchRunResult* r : {&one[i], &three[i]}) {
+      CHECK(std::memcmp(&r->metrics, &alone, sizeof alone) == 0);  // every field, bit for bit
+      CHECK(r->diverged == trace.diverged);
+    }
     CHECK(trace.rows_written == 0);  // trace = false: metrics only
   }
   CHECK(one[0].metrics.max_abs_e != one[2].metrics.max_abs_e);  // the plants differ

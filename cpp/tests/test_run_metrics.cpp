@@ -145,19 +145,32 @@ TEST_CASE("StreamingMetrics: a square that overflows leaves RMS NaN, not inf") {
   CHECK(std::isnan(m.rms_u));
 }
 
-TEST_CASE("StreamingMetrics: a run that stops early takes its window from the last samples it produced") {
+TEST_CASE("StreamingMetrics: a run that stops early has no window statistics until the window is moved there") {
   Samples s;
   for (int k = 0; k < 100; ++k) s.add(k, -k, kNaN);
   // Planned 1000 samples with a window of 10: the run produced 100.
-  const RunMetrics m = stream(s, 1000, 10, kNaN, true);
-  CHECK(m.samples == 100);
-  CHECK(m.max_abs_e == 99.0);
-  CHECK(m.mean_e == 94.5);  // samples 90 … 99
-  CHECK(m.max_abs_u == 99.0);
+  const RunMetrics early = stream(s, 1000, 10, kNaN, true);
+  CHECK(early.samples == 100);
+  CHECK(std::isnan(early.max_abs_e));
+  CHECK(std::isnan(early.mean_e));
+  CHECK(early.run_max_abs_u == 99.0);  // the whole run's figures do exist
+  // run_scenario's second pass: the window ends where the run stopped.
+  const RunMetrics moved = stream(s, 100, 10, kNaN, true);
+  CHECK(moved.max_abs_e == 99.0);
+  CHECK(moved.mean_e == 94.5);  // samples 90 … 99
+  CHECK(moved.max_abs_u == 99.0);
   // Fewer samples than the window: all of them.
   Samples few;
   for (int k = 0; k < 4; ++k) few.add(k, 0, kNaN);
-  CHECK(stream(few, 1000, 10, kNaN, true).mean_e == 1.5);
+  CHECK(stream(few, 4, 10, kNaN, true).mean_e == 1.5);
+}
+
+TEST_CASE("StreamingMetrics: the standard deviation holds when the window's first sample is far from its mean") {
+  Samples s;
+  s.add(1e3, 0, kNaN);  // e(0) of a short window: far from the rest
+  for (int k = 1; k < 1000; ++k) s.add(1e-6 * std::sin(0.1 * k), 0, kNaN);
+  const RunMetrics m = stream(s, 1000, 1000, kNaN, false);
+  CHECK(m.std_e == rel(static_cast<double>(direct(s.e, 0, 1000).std), 1e-12));
 }
 
 TEST_CASE("StreamingMetrics: the funnel share counts |e| >= rho over the whole run, where rho is defined") {

@@ -175,6 +175,21 @@ TEST_CASE("simulate(): a diverging run keeps the sample at which it diverged, at
     CHECK(std::isnan(trace.data(trace.rows_written - 1, kCommand)));
     const RunMetrics m = metrics.finish(true);
     CHECK(m.samples == 11);
-    CHECK(m.max_abs_u == 1e-3 * 9);  // the NaN command is left out
+    CHECK(m.run_max_abs_u == 1e-3 * 9);  // the NaN command is left out
   }
+}
+
+TEST_CASE("simulate(): a trace allocated too small for the run gets no rows, never a write past its end") {
+  const CylinderParams p = held_params();
+  const AsymmetricCylinder plant(p, Disturbances{});
+  SimulationParams sim;
+  sim.duration_s = 0.01;  // 100 samples
+  Trace trace;
+  trace.allocate(10);  // for 10 samples
+  RampCommand ramp;
+  StreamingMetrics metrics = ehservo_test::whole_run_metrics(sim.samples(), sim.controller_period_s);
+  simulate(plant, held_state(p), TrajectoryParams{}, ramp, sim, trace, metrics);
+  CHECK(trace.every == 0);
+  CHECK(trace.rows_written == 0);
+  CHECK(metrics.finish(false).max_abs_u == 1e-3 * 99);  // the metrics still saw every sample
 }

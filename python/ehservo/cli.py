@@ -47,6 +47,7 @@ except ModuleNotFoundError:  # pragma: no cover - older Pythons with tomli insta
 
 PROG = "ehservo"
 MAX_CSV_ROWS = 20000
+MAX_SAMPLES = 10_000_000  # plants of one Monte Carlo set: a million chunks of tasks at most
 CSV_CHANNELS = (("x1_m", "x1_m"), ("e_m", "e_m"), ("u", "u"), ("rho_m", "rho_m"))
 
 
@@ -168,13 +169,22 @@ CSV_CHUNK_ROWS = 4096
 def write_traces_csv(path: Path, job: Job, results: dict) -> int:
     """Traces at most MAX_CSV_ROWS rows long: t, x1d once, then per controller x1, e, u, rho. Written chunk by
     chunk, so no table of the whole file is built in memory. Returns the controller samples per CSV row."""
-    traces = {key: np.asarray(r.trace) for key, r in results.items()}
-    longest = max(traces.values(), key=len)
     every = max(int(r.trace_every) for r in results.values())
+    period = float(job.config.controller_period_s)
+
+    def on_grid(r) -> np.ndarray:
+        """The trace's rows at samples 0, N, 2N, …: the CSV has one time column, so a diverged run's last
+        row, at the sample it diverged on, is left out when that sample is off the grid."""
+        tr = np.asarray(r.trace)
+        if r.diverged and round(r.diverged_at_s / period) % every:
+            return tr[:-1]
+        return tr
+
+    traces = {key: on_grid(r) for key, r in results.items()}
+    longest = max(traces.values(), key=len)
     rows = longest.shape[0]
     stride = max(1, math.ceil(rows / MAX_CSV_ROWS))
     names = ["t_s", "x1d_m"] + [f"{key}_{suffix}" for key in traces for _, suffix in CSV_CHANNELS]
-    period = float(job.config.controller_period_s)
     samples = stride * every
     header = [
         f"ehservo traces of {job.config.name} ({job.config.source})",
@@ -243,7 +253,8 @@ def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
                      "there is no trace CSV and no figure.")
     diverged = [k for k, r in results.items() if r.diverged]
     for k in diverged:
-        notes.append(f"{k} diverged at t = {results[k].diverged_at_s:g} s; its metrics use the rows before.")
+        notes.append(f"{k} diverged at t = {results[k].diverged_at_s:g} s; its metrics use the samples up to "
+                     "that one.")
     if job.overrides:
         notes.append("Overrides: " + ", ".join(f"`{k} = {toml_literal(v)}`" for k, v in job.overrides.items()))
     if len(data_files) > 1:
@@ -354,15 +365,18 @@ def cmd_study(args, out: TextIO) -> int:
     from ehservo.cluster import ClusterError, dask_client
 
     out_dir = _check_out_dir(args.out)
-    if args.plants < 1:
-        raise UsageError(f"--plants must be >= 1, got {args.plants}")
+    if args.plants < 0:
+        raise UsageError(f"--plants must be >= 0, got {args.plants}")
     workers = _cluster_options(args.workers)
     started = time.perf_counter()
-    try:
-        with dask_client(workers, args.scheduler) as client:
-            study.run_all(out_dir, out, client, args.plants)
-    except ClusterError as exc:
-        raise UsageError(str(exc)) from None
+    if args.plants == 0:  # no robustness study: no cluster
+        study.run_all(out_dir, out)
+    else:
+        try:
+            with dask_client(workers, args.scheduler) as client:
+                study.run_all(out_dir, out, client, args.plants)
+        except ClusterError as exc:
+            raise UsageError(str(exc)) from None
     out.write(f"wrote {out_dir / 'study.md'} and study.json in {time.perf_counter() - started:.1f} s\n")
     return 0
 
@@ -429,6 +443,8 @@ def _plant_set(args, path: Path, overrides: dict):
     """The Monte Carlo set of --vary, --margin and --seed on the scenario, checked before any run."""
     from ehservo.robustness.plants import DEFAULT_VARY, MonteCarloError, PlantSet, check_plant_set
 
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
     vary = tuple(v.strip() for v in args.vary.split(",") if v.strip()) if args.vary is not None else DEFAULT_VARY
     if args.vary is not None and not vary:
         raise UsageError("--vary: names no quantity")
@@ -461,10 +477,10 @@ def cmd_montecarlo(args, out: TextIO) -> int:
     from ehservo.robustness import report as mc_report
     from ehservo.robustness.runner import run_plants
 
-    if args.samples < 1:
-        raise UsageError(f"--samples must be >= 1, got {args.samples}")
-    if args.threads < 1:
-        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    if not 1 <= args.samples <= MAX_SAMPLES:
+        raise UsageError(f"--samples must lie in [1, {MAX_SAMPLES:,}], got {args.samples}")
+    if not 1 <= args.threads <= 256:
+        raise UsageError(f"--threads must lie in [1, 256], got {args.threads}")
     workers = _cluster_options(args.workers)
     path = _scenario_file(args.scenario)
     out_dir = _check_out_dir(args.out)
@@ -515,8 +531,12 @@ def cmd_tune(args, out: TextIO) -> int:
         raise UsageError(f"--delay must be >= 0 periods, got {args.delay}")
     if not 0 <= args.max_saturated <= 1:
         raise UsageError(f"--max-saturated must lie in [0, 1], got {args.max_saturated}")
-    if args.storage is not None and not args.storage.startswith("sqlite:///"):
-        raise UsageError(f"--storage {args.storage}: expected sqlite:///FILE.db")
+    if args.storage is not None:
+        if not args.storage.startswith("sqlite:///"):
+            raise UsageError(f"--storage {args.storage}: expected sqlite:///FILE.db")
+        folder = Path(args.storage[len("sqlite:///"):]).parent
+        if not folder.is_dir():
+            raise UsageError(f"--storage {args.storage}: folder {folder} does not exist")
     workers = _cluster_options(args.workers)
     path = _scenario_file(args.scenario)
     out_dir = _check_out_dir(args.out)
@@ -548,7 +568,7 @@ def cmd_tune(args, out: TextIO) -> int:
             result = tuning.tune(client, plants, args.plants, key, args.trials, args.seed,
                                  max_saturated_share=args.max_saturated, storage=args.storage,
                                  study_name=args.study_name, progress=progress)
-    except ClusterError as exc:
+    except (ClusterError, tuning.TuningError) as exc:
         raise UsageError(str(exc)) from None
     tuned = ehservo.load_case_text(plants.text, plants.name, {**dict(plants.overrides), **result.overrides})
     header = (f"{base.name} with {key}'s gains tuned by `ehservo tune` (ehservo {ehservo.__version__}): "
@@ -568,6 +588,8 @@ def cmd_tune(args, out: TextIO) -> int:
                  "`tuned.toml`: the scenario with the tuned gains; `trials.csv`: every trial"]
         (staging / "summary.md").write_text(tuning.summary_markdown(f"Tuning {key} of {base.name}", setup, result),
                                             encoding="utf-8")
+    if result.best_value >= result.start_value:
+        out.write("no trial beat the scenario's own gains: keep the file's\n")
     out.write(f"objective {result.start_value:.4g} with the file's gains, {result.best_value:.4g} tuned; wrote "
               f"{', '.join(p.name for p in written)} to {out_dir}\n")
     return 0
@@ -660,7 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "error transformations, what the networks add over PPARC, the effect of projecting "
                          "θ̂(0), and the largest clean controller period of every controller.")
     stu.add_argument("--plants", type=int, default=1000, metavar="N",
-                     help="plants of the robustness study (default 1000)")
+                     help="plants of the robustness study (default 1000; 0 skips it and its Dask cluster)")
     _cluster_arguments(stu)
     stu.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     stu.set_defaults(func=cmd_study)

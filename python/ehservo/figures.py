@@ -135,7 +135,7 @@ class CaseFigures:
         self.window_s = float(config.metrics_window_s)
         self.duration_s = float(config.duration_s)
         self.settings = config.to_dict()
-        # Every trace row is drawn; a decimated trace says so in each title.
+        # A decimated trace says so in each title (and a long line is drawn as its envelope: _envelope).
         every = max(int(getattr(r, "trace_every", 1)) for r in self.results.values())
         h = float(config.controller_period_s)
         self.caption = (f" (trace: one sample in {every}, every {every * h:g} s; metrics from every sample)"
@@ -298,7 +298,8 @@ class CaseFigures:
             ax.set_ylim(-1.3 * typical, 1.3 * typical)
             outside = np.abs(u) > 1.3 * typical
             k = int(np.nanargmax(np.abs(u)))
-            ax.set_title(f"off the axis: {int(outside.sum())} samples, up to |u| = {peak:.3g} V at t = {t[k]:.4g} s",
+            rows = "samples" if not self.caption else "trace rows"
+            ax.set_title(f"off the axis: {int(outside.sum())} {rows}, up to |u| = {peak:.3g} V at t = {t[k]:.4g} s",
                          loc="right", fontsize=7, color="0.3")
         ax.set_ylabel("control input $u$ (V)")
         fig.suptitle(f"{self.title}: control input of {self._primary_label()}" + self.caption)

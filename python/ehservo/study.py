@@ -119,7 +119,7 @@ def margin_study(cases=(1, 2, 3)) -> list[dict]:
 ROBUSTNESS_CASE = 2
 ROBUSTNESS_CONTROLLERS = ("C1", "C3", "PID")  # PPNARC, PPARC, PID of Case 2
 CANOPEN_LOOP = (1e-3, 1)  # period, delay
-# The machine's valve: a 600 Hz high-response spool (the realistic rig's), drawn over 300-900 Hz; Case 2's
+# The machine's valve: a 600 Hz high-response spool (the realistic rig's), drawn over 240-960 Hz; Case 2's
 # 80 Hz is a placeholder the paper's gains were never meant for (README: the realistic rig). The plant is
 # integrated at 50 µs for it. The tuned files were tuned on these plants (seed 1); the study draws others.
 ROBUSTNESS_OVERRIDES = {"plant.valve.spool_natural_frequency_rad_s": 3769.9, "simulation.plant_substeps": 2}
@@ -231,7 +231,7 @@ def _markdown(study: dict) -> str:
                   "over the metrics window, and the share of clean runs", "",
                   f"The same plants in every cell (`ehservo.robustness.plants`, seed {STUDY_SEED}, margin 0.1; the "
                   f"tuned gains were tuned on other plants, seed {TUNING_SEED}), with a 600 Hz spool drawn over "
-                  "300-900 Hz. A diverged run counts as infinite in the percentiles.", "",
+                  "240-960 Hz. A diverged run counts as infinite in the percentiles.", "",
                   robustness_table([r for r in rows if r["table"] == "loops"]), "",
                   "What separates the loops:", "", robustness_table([r for r in rows if r["table"] == "parts"])]
     return "\n".join(lines) + "\n"

@@ -75,8 +75,9 @@ def summary_markdown(title: str, setup: Sequence[str], stats: Sequence[dict], fi
 
 
 def drawn_keys(rows: Sequence[dict]) -> list[str]:
-    """The columns of the drawn values: dotted keys with more than one value among the rows."""
-    keys = [k for k in (rows[0] if rows else {}) if "." in k]
+    """The columns of the drawn values: dotted keys with more than one value among the rows (a noise seed is
+    drawn too, but is no parameter)."""
+    keys = [k for k in (rows[0] if rows else {}) if "." in k and not k.endswith(".seed")]
     return [k for k in keys if isinstance(rows[0][k], (int, float)) and not isinstance(rows[0][k], bool)
             and len({r[k] for r in rows}) > 1]
 

@@ -19,7 +19,8 @@ RESULT_COLUMNS = ("max_abs_e", "rms_e", "max_abs_u", "saturated_share", "funnel_
 
 def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[str], threads: int = 1) -> list[dict]:
     """One Dask task: the samples' plants, every controller on each, in C++. One row per (sample, controller):
-    the sample, the controller, the drawn values, then RESULT_COLUMNS."""
+    the sample, the controller, the drawn values, then RESULT_COLUMNS: max |e| and RMS e over the metrics
+    window, max |u| and the saturated share over the whole run, the funnel share, diverged, clean."""
     base = plants.base()
     d = base.to_dict()
     limit = float(d["plant"]["valve"]["saturation_v"])

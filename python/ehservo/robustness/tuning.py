@@ -6,10 +6,12 @@ with the same seed, for every controller, so a PID tuned this way meets PPNARC o
 period and delay asked for. A trial's plants run as Dask tasks (``runner.run_plants``); trials follow one
 another, so with one seed the study is the same on any number of workers.
 
-Objective: the 95th percentile over the plants of J = max |e| of a run that is clean and holds |u| at or
-beyond the valve's rated input for at most ``max_saturated_share`` of its samples, and J = PENALTY_M for any
-other run, plus PENALTY_M times the share of such runs (so a trial with many bad runs still ranks by how
-many). PENALTY_M = 0.1 m is five times the trajectory's amplitude: no tracking error comes near it.
+Objective: the 95th percentile over the plants of J = max |e| of a run that does not diverge and holds |u|
+at or beyond the valve's rated input (saturation_v, clipped by the controller or not) for at most
+``max_saturated_share`` of its samples, and J = PENALTY_M for any other run, plus PENALTY_M times the share
+of such runs (so a trial with many bad runs still ranks by how many). PENALTY_M = 0.1 m is five times the
+trajectory's amplitude: no tracking error comes near it. The same rule for every controller, whether it
+clips its output (PID) or not (PPNARC): the saturated share counts the samples either way.
 
 Search ranges (log-uniform unless said):
 
@@ -26,6 +28,7 @@ sampler's random state is not stored, so a resumed study's later suggestions dif
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,7 +83,7 @@ def search_space(spec: dict, period_s: float) -> list[Gain]:
 
 def objective_of(rows: Sequence[dict], max_saturated_share: float) -> float:
     """The objective of one trial's runs (the module docstring)."""
-    bad = [not r["clean"] or r["saturated_share"] > max_saturated_share or r["max_abs_e"] is None for r in rows]
+    bad = [r["diverged"] or r["saturated_share"] > max_saturated_share or r["max_abs_e"] is None for r in rows]
     j = np.array([PENALTY_M if b else r["max_abs_e"] for r, b in zip(rows, bad)])
     return float(np.quantile(j, 0.95, method="inverted_cdf")) + PENALTY_M * float(np.mean(bad))
 
@@ -119,9 +122,23 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
         return evaluate(gains_of(params))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    # What the trials were measured on: a stored study resumes only on the same.
+    setup = json.dumps({"scenario": plants.text, "overrides": [list(o) for o in plants.overrides],
+                        "vary": list(plants.vary), "margin": plants.margin, "plant_seed": plants.seed,
+                        "plants": n_plants, "controller": controller, "sampler_seed": seed,
+                        "max_saturated_share": max_saturated_share}, sort_keys=True, default=str)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed),
                                 storage=storage, study_name=study_name or f"{base.name}-{controller}",
                                 load_if_exists=storage is not None)
+    stored = study.user_attrs.get("ehservo_setup")
+    if stored is None:
+        if study.trials:
+            raise TuningError(f"study '{study.study_name}' in {storage} was not written by ehservo tune")
+        study.set_user_attr("ehservo_setup", setup)
+    elif stored != setup:
+        raise TuningError(f"study '{study.study_name}' in {storage} was tuned on another setup (scenario, "
+                          "overrides, period, delay, plants, seeds, --vary, --margin or --max-saturated differ): "
+                          "resume it with the same options, or give --study-name a new name")
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     start = evaluate({})
     callbacks = []
@@ -143,7 +160,8 @@ def write_trials_csv(path: Path, result: TuningResult) -> None:
     with open(path, "w", encoding="utf-8", newline="\n") as f:
         f.write(",".join(["trial", "objective_m", *names]) + "\n")
         for number, value, params in result.trials:
-            f.write(",".join([str(number), repr(value), *(repr(params.get(n, "")) for n in names)]) + "\n")
+            f.write(",".join([str(number), repr(value), *(repr(params[n]) if n in params else "" for n in names)])
+                    + "\n")
 
 
 def write_plots(out_dir: Path, result: TuningResult) -> list[Path]:
@@ -176,7 +194,10 @@ def write_plots(out_dir: Path, result: TuningResult) -> list[Path]:
 
 
 def summary_markdown(title: str, setup: Sequence[str], result: TuningResult) -> str:
+    worse = result.best_value >= result.start_value
     lines = [f"# {title}", "", *[f"- {s}" for s in setup], "",
+             *([f"**No trial beat the scenario's own gains** ({result.start_value:.4g}): the tuned file holds the "
+                "best trial's, which are no better; keep the file's.", ""] if worse else []),
              f"Objective (95th percentile of max |e| over the plants, a bad run counting {PENALTY_M} m, plus "
              f"{PENALTY_M} m × the share of bad runs): the scenario's own gains {result.start_value:.4g}, tuned "
              f"{result.best_value:.4g} after {len(result.trials)} trials.", "", "| gain | tuned |", "|---|---:|"]

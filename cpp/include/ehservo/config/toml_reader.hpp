@@ -97,6 +97,14 @@ class TomlReader {
     read(key, *node, value);
   }
 
+  // A key that may be left out: the field keeps its default. Only for
+  // output options, never for a value that changes what is simulated.
+  template <class T>
+  void optional(const char* key, T& value) {
+    seen_.insert(key);
+    if (const toml::node* node = table_.get(key)) read(key, *node, value);
+  }
+
   template <class S>
   void section(const char* key, S& value) {
     seen_.insert(key);

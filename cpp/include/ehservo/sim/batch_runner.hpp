@@ -2,13 +2,15 @@
 // Carlo chunk or a tuning trial asks of the simulator. Run (i, j) is
 // scenario i with controller j; its result lands at i·controllers + j, so the
 // results do not depend on the number of threads or on which thread ran
-// what. Each thread keeps one trace (no rows) and one StreamingMetrics and
-// reuses their memory for every run it takes. Setup allocates (threads,
-// controllers' copies of the scenario); the runs themselves do not.
+// what. Each thread keeps one trace (no rows) and one StreamingMetrics for
+// every run it takes. Setup allocates (the threads, the results); the runs
+// themselves do not.
 #pragma once
 
 #include <atomic>
 #include <cstddef>
+#include <exception>
+#include <mutex>
 #include <string>
 #include <thread>
 #include <vector>
@@ -24,7 +26,12 @@ struct BatchRunResult {
 };
 
 // `specs[i][j]`: scenario i's controller j (found by the caller). `scenarios`
-// must keep no trace (simulation.trace = false): this runs metrics only.
+// must keep no trace (simulation.trace = false): this runs metrics only. At
+// most one thread per run and kMaxBatchThreads are used. A run that throws
+// (a failed allocation in its setup) stops the batch: every thread is
+// joined, then the first exception is rethrown here.
+inline constexpr int kMaxBatchThreads = 256;
+
 inline std::vector<BatchRunResult> run_batch(const std::vector<CaseConfig>& scenarios,
                                              const std::vector<std::vector<const ControllerSpec*>>& specs,
                                              int threads) {
@@ -32,23 +39,45 @@ inline std::vector<BatchRunResult> run_batch(const std::vector<CaseConfig>& scen
   const std::size_t total = scenarios.size() * per;
   std::vector<BatchRunResult> results(total);
   std::atomic<std::size_t> next{0};
-  auto work = [&] {
-    Trace trace;
-    StreamingMetrics metrics;
-    for (std::size_t run = next++; run < total; run = next++) {
-      const CaseConfig& c = scenarios[run / per];
-      BatchRunResult& r = results[run];
-      r.metrics = run_scenario(c, *specs[run / per][run % per], trace, metrics);
-      r.diverged = trace.diverged;
-      r.diverged_at_s = trace.diverged_at_s;
+  std::exception_ptr failure;
+  std::mutex failure_mutex;
+  auto work = [&]() noexcept {
+    try {
+      Trace trace;
+      StreamingMetrics metrics;
+      for (std::size_t run = next++; run < total; run = next++) {
+        const CaseConfig& c = scenarios[run / per];
+        BatchRunResult& r = results[run];
+        r.metrics = run_scenario(c, *specs[run / per][run % per], trace, metrics);
+        r.diverged = trace.diverged;
+        r.diverged_at_s = trace.diverged_at_s;
+      }
+    } catch (...) {
+      next = total;  // the others stop after their current run
+      const std::lock_guard<std::mutex> lock(failure_mutex);
+      if (!failure) failure = std::current_exception();
     }
   };
-  const int n = threads < 1 ? 1 : threads;
-  std::vector<std::thread> pool;
-  pool.reserve(static_cast<std::size_t>(n - 1));
-  for (int t = 1; t < n; ++t) pool.emplace_back(work);
-  work();  // the calling thread is one of the pool
-  for (std::thread& t : pool) t.join();
+  const std::size_t wanted = static_cast<std::size_t>(threads < 1 ? 1 : threads > kMaxBatchThreads ? kMaxBatchThreads
+                                                                                                    : threads);
+  const std::size_t n = total < wanted ? (total > 0 ? total : 1) : wanted;
+  {
+    // Joined on every path out of this block, a failed thread start included.
+    struct Pool {
+      std::vector<std::thread> threads;
+      ~Pool() {
+        for (std::thread& t : threads)
+          if (t.joinable()) t.join();
+      }
+    } pool;
+    pool.threads.reserve(n - 1);
+    try {
+      for (std::size_t t = 1; t < n; ++t) pool.threads.emplace_back(work);
+    } catch (...) {  // fewer threads than asked: the ones running and this one finish the batch
+    }
+    work();  // the calling thread is one of the pool
+  }
+  if (failure) std::rethrow_exception(failure);
   return results;
 }
 

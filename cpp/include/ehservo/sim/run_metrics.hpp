@@ -27,7 +27,6 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
-#include <vector>
 
 #include "ehservo/types.hpp"
 
@@ -132,14 +131,17 @@ inline Eigen::Index window_samples(Scalar window_s, Scalar period_s) noexcept {
   return static_cast<Eigen::Index>(std::nearbyint(window_s / period_s));
 }
 
+// The window is the last window_samples of the planned run. A run that
+// stops early (diverges) has its window end where it stopped: since the
+// simulation is deterministic, run_scenario runs it again with the window
+// moved there (samples = the samples it produced) rather than keep every
+// sample of a window that may be as long as the run. So memory is fixed,
+// whatever the window or the duration.
 class StreamingMetrics {
  public:
-  // Setup, the one allocation: a ring of the last window_samples values of e
-  // and u, from which a run that diverges before its window recomputes the
-  // window it did reach. Bounded by the window, not by the run's length.
-  void prepare(const MetricsWindow& w) {
+  // Setup (allocates nothing: the struct is all there is).
+  void prepare(const MetricsWindow& w) noexcept {
     w_ = w;
-    ring_.resize(2 * static_cast<std::size_t>(w.window_samples > 0 ? w.window_samples : 1));
     restart();
   }
 
@@ -147,7 +149,6 @@ class StreamingMetrics {
     window_ = WindowStatistics{};
     window_start_ = w_.samples - w_.window_samples;
     added_ = 0;
-    slot_ = 0;
     last_outside_ = -1;
     rho_defined_ = 0;
     rho_violated_ = 0;
@@ -169,29 +170,17 @@ class StreamingMetrics {
       ++rho_defined_;
       if (!(abs_e < rho)) ++rho_violated_;
     }
-    ring_[slot_] = e;
-    ring_[slot_ + 1] = u;
-    slot_ = slot_ + 2 == ring_.size() ? 0 : slot_ + 2;
-    if (k >= window_start_) window_.add(e, u);
+    if (k >= window_start_ && k < w_.samples) window_.add(e, u);
   }
 
-  // The metrics of the samples added so far: the whole run, or (diverged)
-  // the rows before and at the divergence.
+  // The metrics of the samples added so far. The window's statistics exist
+  // only if the window's last sample was added (complete() is true);
+  // otherwise they are NaN and the caller reruns with the window moved.
   RunMetrics finish(bool diverged) const noexcept {
     RunMetrics m;
     m.samples = added_;
     if (added_ == 0) return m;
-    if (added_ == w_.samples) {
-      window_.write(m);
-    } else {  // the run stopped early: its window is the last samples it did produce
-      WindowStatistics last;
-      const Eigen::Index n = added_ < ring_samples() ? added_ : ring_samples();
-      for (Eigen::Index k = added_ - n; k < added_; ++k) {
-        const std::size_t slot = 2 * static_cast<std::size_t>(k % ring_samples());
-        last.add(ring_[slot], ring_[slot + 1]);
-      }
-      last.write(m);
-    }
+    if (complete()) window_.write(m);
     if (run_max_abs_u_ >= 0) m.run_max_abs_u = run_max_abs_u_;
     m.saturated_share = static_cast<Scalar>(saturated_) / static_cast<Scalar>(added_);
     if (rho_defined_ > 0) m.funnel_violation_share = static_cast<Scalar>(rho_violated_) / rho_defined_;
@@ -200,17 +189,15 @@ class StreamingMetrics {
     return m;
   }
 
+  bool complete() const noexcept { return added_ >= w_.samples; }
+  Eigen::Index added() const noexcept { return added_; }
   const MetricsWindow& window() const noexcept { return w_; }
 
  private:
-  Eigen::Index ring_samples() const noexcept { return static_cast<Eigen::Index>(ring_.size() / 2); }
-
   MetricsWindow w_;
-  std::vector<Scalar> ring_;  // e, u of sample k at 2·(k mod window)
   WindowStatistics window_;
   Eigen::Index window_start_ = 0;
   Eigen::Index added_ = 0;
-  std::size_t slot_ = 0;  // where sample added_ goes: 2·(added_ mod window)
   Eigen::Index last_outside_ = -1;
   std::int64_t rho_defined_ = 0;
   std::int64_t rho_violated_ = 0;

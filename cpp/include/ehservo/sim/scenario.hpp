@@ -129,17 +129,28 @@ inline MetricsWindow metrics_window(const CaseConfig& c) noexcept {
 
 // Runs one controller of the scenario over the whole simulation: one
 // dispatch on the controller's type, then a concrete, inlined loop. The
-// trace and the metrics are sized here (setup); a second run of the same
-// size reuses their memory.
+// trace is sized here (setup); a second run of the same size reuses its
+// memory. A run that diverges before its window ends runs again with the
+// window ending where it stopped (the same samples, bit for bit: the
+// simulation is deterministic), so the metrics keep no samples.
 inline RunMetrics run_scenario(const CaseConfig& c, const ControllerSpec& spec, Trace& trace,
                                StreamingMetrics& metrics) {
   AnyController controller = make_controller(c, spec, c.simulation.controller_period_s);
   const AsymmetricCylinder plant = make_plant(c);
   trace.allocate(c.simulation.samples(), trace_every_of(c.simulation));
-  metrics.prepare(metrics_window(c));
-  controller.visit([&](auto& ctrl) {
-    simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, c.simulation, trace, metrics);
-  });
+  MetricsWindow window = metrics_window(c);
+  metrics.prepare(window);
+  auto run = [&] {
+    controller.visit([&](auto& ctrl) {
+      simulate(plant, c.initial_state.plant_state(), c.trajectory, ctrl, c.simulation, trace, metrics);
+    });
+  };
+  run();
+  if (!metrics.complete()) {
+    window.samples = metrics.added();
+    metrics.prepare(window);
+    run();
+  }
   return metrics.finish(trace.diverged);
 }
 

@@ -37,6 +37,7 @@ struct SimulationParams {
   int input_delay_periods = 0;
   // The trace keeps samples 0, N, 2N, … (N = trace_every), or none: the
   // metrics never need it, so a run's memory need not grow with its length.
+  // Optional keys (default: every sample).
   bool trace = true;
   int trace_every = 1;
 
@@ -46,8 +47,8 @@ struct SimulationParams {
     v("controller_period_s", controller_period_s);
     v("plant_substeps", plant_substeps);
     v("input_delay_periods", input_delay_periods);
-    v("trace", trace);
-    v("trace_every", trace_every);
+    v.optional("trace", trace);  // output options: a file written before them still loads
+    v.optional("trace_every", trace_every);
   }
 
   Eigen::Index samples() const noexcept {
@@ -212,9 +213,9 @@ class SampledPlant {
 };
 
 // Runs the closed loop from `initial` for sim.samples() samples, into the
-// preallocated `trace` (allocated for sim.samples() and its decimation) and
-// `metrics` (prepared for sim.samples()). The controller is reset first.
-// Allocates nothing, never throws.
+// preallocated `trace` (allocated for sim.samples() and its decimation; a
+// trace with fewer rows than that gets none) and `metrics` (prepared). The
+// controller is reset first. Allocates nothing, never throws.
 template <class Controller>
 void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const TrajectoryParams& trajectory,
               Controller& controller, const SimulationParams& sim, Trace& trace,
@@ -228,6 +229,7 @@ void simulate(const AsymmetricCylinder& plant, const PlantState& initial, const 
   trace.rows_written = 0;
   trace.diverged = false;
   trace.funnel_clips = 0;
+  if (trace.data.rows() < Trace::rows_for(n, trace.every)) trace.every = 0;  // never past the buffer
   int until_row = 0;  // samples until the next trace row (a countdown: no division per sample)
   for (Eigen::Index k = 0; k < n; ++k) {
     const Scalar t = static_cast<Scalar>(k) * h;

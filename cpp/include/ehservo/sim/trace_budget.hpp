@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
+#include <exception>
 #include <fstream>
 #include <string>
 
@@ -18,16 +19,42 @@ namespace ehservo {
 // rest to the process (Python, figures, CSV) and the machine.
 inline constexpr double kTraceShareOfAvailable = 0.75;
 
-// MemAvailable of /proc/meminfo (the kernel's estimate of what can be
-// allocated without swapping), in bytes; 0 where it cannot be read.
+// What this process can still allocate, in bytes: MemAvailable of
+// /proc/meminfo (the kernel's estimate of what can be allocated without
+// swapping), or less if the process's cgroup (v2: memory.max −
+// memory.current; a container's or a systemd unit's limit) allows less. 0
+// where neither can be read: nothing is then refused.
 inline std::uint64_t available_memory_bytes() {
-  std::ifstream in("/proc/meminfo");
-  std::string key;
-  std::uint64_t kib = 0;
-  std::string unit;
-  while (in >> key >> kib >> unit)
-    if (key == "MemAvailable:") return kib * 1024;
-  return 0;
+  std::uint64_t available = 0;
+  {
+    std::ifstream in("/proc/meminfo");
+    std::string key, unit;
+    std::uint64_t kib = 0;
+    while (in >> key >> kib >> unit)
+      if (key == "MemAvailable:") {
+        available = kib * 1024;
+        break;
+      }
+  }
+  std::ifstream group_file("/proc/self/cgroup");
+  std::string line, group;
+  while (std::getline(group_file, line))
+    if (line.rfind("0::", 0) == 0) group = line.substr(3);  // the v2 hierarchy's line
+  if (!group.empty()) {
+    std::ifstream max_file("/sys/fs/cgroup" + group + "/memory.max");
+    std::ifstream current_file("/sys/fs/cgroup" + group + "/memory.current");
+    std::string max_text;
+    std::uint64_t current = 0;
+    if (max_file >> max_text && max_text != "max" && current_file >> current) {
+      try {
+        const std::uint64_t limit = std::stoull(max_text);
+        const std::uint64_t left = limit > current ? limit - current : 0;
+        if (available == 0 || left < available) available = left;
+      } catch (const std::exception&) {  // not a number: no limit known
+      }
+    }
+  }
+  return available;
 }
 
 inline std::string format_bytes(double bytes) {
@@ -44,7 +71,8 @@ inline std::string format_bytes(double bytes) {
 
 // Empty if `runs` traces of the scenario fit in `available` bytes (0:
 // unknown, nothing refused); otherwise why not, naming the memory needed and
-// the options that avoid it.
+// the options that avoid it. The metrics need no memory of their own
+// (run_metrics.hpp), whatever the window.
 inline std::string trace_refusal(const CaseConfig& c, int runs, std::uint64_t available) {
   const double need = static_cast<double>(trace_bytes(c.simulation)) * runs;
   const double budget = kTraceShareOfAvailable * static_cast<double>(available);
