@@ -56,8 +56,9 @@ def main(argv=None) -> int:
     runs, repeats = (16, 1) if args.quick else (RUNS, REPEATS)
     path = ehservo.case_path(2)
     plants = PlantSet.of_scenario(path, {}, vary=FULL_LENGTH_VARY, margin=DEFAULT_MARGIN, seed=1)
-    d = plants.base().to_dict()
-    configs = [plants.sample(i, d)[1] for i in range(runs)]
+    base = plants.base()
+    d = base.to_dict()
+    configs = [plants.sample(i, base, d)[1] for i in range(runs)]
     cores = min(2, os.cpu_count() or 1)
     r: dict = {"runs": runs, "repeats": repeats, "cores": cores, "quick": args.quick}
     r["runs_diverged"] = sum(row["C1"]["diverged"] for row in _core.run_batch(configs, ["C1"], cores))

@@ -386,12 +386,10 @@ def cmd_calibrate(args, out: TextIO) -> int:
     from ehservo.cluster import ClusterError, dask_client
 
     out_dir = _check_out_dir(args.out)
-    if args.workers is None:
-        args.workers = 2
-    for flag, value, low in (("--generations", args.generations, 1), ("--population", args.population, 1),
-                             ("--workers", args.workers, 1)):
-        if value is not None and value < low:
-            raise UsageError(f"{flag} must be >= {low}, got {value}")
+    args.workers = _cluster_options(args.workers)
+    for flag, value in (("--generations", args.generations), ("--population", args.population)):
+        if value < 1:
+            raise UsageError(f"{flag} must be >= 1, got {value}")
     started = time.perf_counter()
     where = args.scheduler or f"a LocalCluster of {args.workers} workers"
     out.write(f"calibrating {len(calibration.FITTED)} open choices and PPRC's θ̂ on "

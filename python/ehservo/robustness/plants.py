@@ -169,12 +169,13 @@ class PlantSet:
                 out.update(u.draw(np.random.default_rng([self.seed, i, j]), d, self.margin))
         return out
 
-    def sample(self, i: int, d: Optional[dict] = None) -> tuple[dict, _core.CaseConfig]:
+    def sample(self, i: int, base: Optional[_core.CaseConfig] = None,
+               d: Optional[dict] = None) -> tuple[dict, _core.CaseConfig]:
+        """Sample i: its drawn values and its scenario. `base`, `d`: base() and its to_dict(), if at hand."""
         drawn = self.draws(i, d)
         overrides = dict(self.overrides)
         if "simulation.controller_period_s" in drawn:  # the plant keeps its integration step
-            base = self.base()
-            overrides.update(loop_overrides(base, drawn["simulation.controller_period_s"]))
+            overrides.update(loop_overrides(base or self.base(), drawn["simulation.controller_period_s"]))
         return drawn, load_case_text(self.text, self.name, {**overrides, **drawn})
 
 

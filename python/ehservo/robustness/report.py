@@ -10,6 +10,11 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+def _max_error(rows: Sequence[dict]) -> np.ndarray:
+    """max |e| of each run, a diverged run's infinite."""
+    return np.array([np.inf if r["diverged"] or r["max_abs_e"] is None else r["max_abs_e"] for r in rows])
+
+
 def statistics(rows: Iterable[dict], controllers: Sequence[str]) -> list[dict]:
     """Per controller: median, 95th percentile and worst max |e| over its runs (a diverged run counts as
     infinite), and the share of clean runs."""
@@ -17,7 +22,7 @@ def statistics(rows: Iterable[dict], controllers: Sequence[str]) -> list[dict]:
     rows = list(rows)
     for key in controllers:
         mine = [r for r in rows if r["controller"] == key]
-        e = np.array([math.inf if r["diverged"] or r["max_abs_e"] is None else r["max_abs_e"] for r in mine])
+        e = _max_error(mine)
         out.append({"controller": key, "label": mine[0]["label"] if mine else key, "runs": len(mine),
                     "median_max_abs_e": float(np.quantile(e, 0.5, method="inverted_cdf")) if mine else None,
                     "p95_max_abs_e": float(np.quantile(e, 0.95, method="inverted_cdf")) if mine else None,
@@ -80,10 +85,6 @@ def drawn_keys(rows: Sequence[dict]) -> list[str]:
     keys = [k for k in (rows[0] if rows else {}) if "." in k and not k.endswith(".seed")]
     return [k for k in keys if isinstance(rows[0][k], (int, float)) and not isinstance(rows[0][k], bool)
             and len({r[k] for r in rows}) > 1]
-
-
-def _max_error(rows: Sequence[dict]) -> np.ndarray:
-    return np.array([np.inf if r["diverged"] or r["max_abs_e"] is None else r["max_abs_e"] for r in rows])
 
 
 def distribution_figure(rows: Sequence[dict], controllers: Sequence[str], path: Path, title: str) -> Path:

@@ -24,7 +24,7 @@ def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[st
     base = plants.base()
     d = base.to_dict()
     limit = float(d["plant"]["valve"]["saturation_v"])
-    drawn, configs = zip(*(plants.sample(i, d) for i in samples)) if samples else ((), ())
+    drawn, configs = zip(*(plants.sample(i, base, d) for i in samples)) if samples else ((), ())
     results = _core.run_batch(list(configs), list(controllers), threads)
     rows = []
     for i, values, per_controller in zip(samples, drawn, results):

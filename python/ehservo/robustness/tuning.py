@@ -105,9 +105,9 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
     """Runs the study (see the module docstring). `plants` already holds the loop's overrides."""
     import optuna
 
-    base = plants.base()
-    spec = base.to_dict()["controllers"][controller]
-    period = base.to_dict()["simulation"]["controller_period_s"]
+    base = plants.base().to_dict()
+    spec = base["controllers"][controller]
+    period = base["simulation"]["controller_period_s"]
     space = search_space(spec, period)
 
     def evaluate(overrides: dict) -> float:
@@ -128,7 +128,7 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
                         "plants": n_plants, "controller": controller, "sampler_seed": seed,
                         "max_saturated_share": max_saturated_share}, sort_keys=True, default=str)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed),
-                                storage=storage, study_name=study_name or f"{base.name}-{controller}",
+                                storage=storage, study_name=study_name or f"{base['name']}-{controller}",
                                 load_if_exists=storage is not None)
     stored = study.user_attrs.get("ehservo_setup")
     if stored is None:
