@@ -23,6 +23,8 @@ struct Server {
   std::map<std::pair<std::uint16_t, std::uint8_t>, std::vector<std::uint8_t>> od;
   bool silent = false;
   bool break_toggle = false;
+  std::uint16_t echo_index_offset = 0;  // answers naming another index than asked (a broken echo)
+  int indicated_size_offset = 0;        // a segmented upload indicates its size off by this many bytes
   // transfer state
   std::pair<std::uint16_t, std::uint8_t> at{};
   std::vector<std::uint8_t> buffer;
@@ -35,8 +37,9 @@ struct Server {
     f.id = canopen::sdo_response_cob_id(node);
     f.dlc = 8;
     f.data[0] = cs;
-    f.data[1] = static_cast<std::uint8_t>(at.first & 0xFF);
-    f.data[2] = static_cast<std::uint8_t>(at.first >> 8);
+    const std::uint16_t index = static_cast<std::uint16_t>(at.first + echo_index_offset);
+    f.data[1] = static_cast<std::uint8_t>(index & 0xFF);
+    f.data[2] = static_cast<std::uint8_t>(index >> 8);
     f.data[3] = at.second;
     return f;
   }
@@ -63,7 +66,7 @@ struct Server {
         std::memcpy(&out.data[4], buffer.data(), buffer.size());
       } else {
         out = reply(0x41);
-        canopen::put_u32(out, 4, static_cast<std::uint32_t>(buffer.size()));
+        canopen::put_u32(out, 4, static_cast<std::uint32_t>(static_cast<int>(buffer.size()) + indicated_size_offset));
         offset = 0;
         toggle = 0;
       }
@@ -219,4 +222,110 @@ TEST_CASE("SdoClient: frames of other nodes, and answers no request asked for, a
   f.id = canopen::sdo_response_cob_id(17);
   CHECK_FALSE(c.on_frame(f));
   CHECK(c.busy());
+}
+
+TEST_CASE("SdoClient: each download size gets its own command byte, 0 bytes segmented") {
+  // CiA 301 §7.2.4.3.3: expedited with the size indicated carries 1-4 bytes (n = 4 - size in bits 2-3);
+  // 0 bytes cannot be said that way (0x23 | 4 << 2 would be 0x33, a command specifier of 1 with bit 4
+  // set): a segmented download of size 0, whose one segment carries no data.
+  const std::uint8_t expected[] = {0x21, 0x2F, 0x2B, 0x27, 0x23, 0x21, 0x21, 0x21, 0x21};
+  for (std::size_t n = 0; n <= 8; ++n) {
+    CAPTURE(n);
+    Server s;
+    s.od[{0x2100, 0}] = {0xEE};
+    std::uint8_t bytes[8];
+    for (std::size_t i = 0; i < n; ++i) bytes[i] = static_cast<std::uint8_t>(0xA0 + i);
+    SdoClient c;
+    c.download(16, 0x2100, 0, bytes, n, 0.1);
+    run(c, s);
+    REQUIRE(c.state() == SdoClient::State::kDone);
+    REQUIRE(!s.received.empty());
+    CHECK(s.received[0].data[0] == expected[n]);
+    CHECK(s.od[{0x2100, 0}] == std::vector<std::uint8_t>(bytes, bytes + n));
+    if (n == 0) {
+      REQUIRE(s.received.size() == 2);
+      CHECK(canopen::get_u32(s.received[0], 4) == 0);  // size indicated: 0
+      CHECK(s.received[1].data[0] == 0x0F);            // the last segment, toggle 0, 7 bytes unused
+    }
+  }
+}
+
+TEST_CASE("SdoClient: an answer that echoes another object is a protocol error, not this transfer's answer") {
+  Server s;
+  s.od[{0x1017, 0}] = {0x00, 0x00};
+  s.echo_index_offset = 1;  // answers 0x1018 to a request for 0x1017
+  for (const bool upload : {true, false}) {
+    CAPTURE(upload);
+    SdoClient c;
+    if (upload)
+      c.upload(16, 0x1017, 0, 0.1);
+    else
+      c.download_u32(16, 0x1017, 0, 50, 2, 0.1);
+    run(c, s);
+    CHECK(c.state() == SdoClient::State::kAborted);
+    CHECK(c.abort_code() == 0x05040001);
+    Frames out;
+    c.poll(1.0, out);  // the client's abort goes to the server, naming its own object
+    REQUIRE(out.size() == 1);
+    CHECK(out[0].data[0] == 0x80);
+    CHECK(canopen::get_u16(out[0], 1) == 0x1017);
+  }
+}
+
+TEST_CASE("SdoClient: a server abort naming another object is not this transfer's: the real answer still counts") {
+  Server s;
+  s.od[{0x1017, 0}] = {0x32, 0x00};
+  SdoClient c;
+  c.upload(16, 0x1017, 0, 0.1);
+  Frames out;
+  c.poll(0.0, out);
+  REQUIRE(out.size() == 1);
+  CanFrame stray;  // an abort of 0x1016.1, left from another transfer (a previous master's, say)
+  stray.id = canopen::sdo_response_cob_id(16);
+  stray.dlc = 8;
+  stray.data[0] = 0x80;
+  stray.data[1] = 0x16;
+  stray.data[2] = 0x10;
+  stray.data[3] = 0x01;
+  canopen::put_u32(stray, 4, 0x08000022);
+  CHECK_FALSE(c.on_frame(stray));
+  CHECK(c.busy());
+  CanFrame answer;
+  REQUIRE(s.answer(out[0], answer));
+  CHECK(c.on_frame(answer));
+  REQUIRE(c.state() == SdoClient::State::kDone);
+  CHECK(c.value_u32() == 0x32);
+  stray.data[1] = 0x17;  // the same abort naming this transfer's object ends it
+  stray.data[2] = 0x10;
+  stray.data[3] = 0x00;
+  c.upload(16, 0x1017, 0, 0.1);
+  out.clear();
+  c.poll(0.0, out);
+  CHECK(c.on_frame(stray));
+  CHECK(c.state() == SdoClient::State::kAborted);
+  CHECK(c.abort_code() == 0x08000022);
+}
+
+TEST_CASE("SdoClient: a segmented upload whose bytes do not add up to the indicated size is aborted") {
+  const std::string name = "ehservo rig valve 01";  // 20 bytes: three segments
+  for (const int off : {-1, +1, -7, +7}) {
+    CAPTURE(off);
+    Server s;
+    s.od[{0x1008, 0}] = std::vector<std::uint8_t>(name.begin(), name.end());
+    s.indicated_size_offset = off;
+    SdoClient c;
+    c.upload(16, 0x1008, 0, 0.1);
+    run(c, s);
+    CHECK(c.state() == SdoClient::State::kAborted);
+    // indicated fewer than sent: too high; more than sent: too low (CiA 301 table 22)
+    CHECK(c.abort_code() == (off < 0 ? 0x06070012u : 0x06070013u));
+  }
+  Server s;
+  s.od[{0x1008, 0}] = std::vector<std::uint8_t>(40, 'x');  // indicates more than the client can hold
+  SdoClient c;
+  c.upload(16, 0x1008, 0, 0.1);
+  run(c, s);
+  CHECK(c.state() == SdoClient::State::kAborted);
+  CHECK(c.abort_code() == 0x05040005);
+  CHECK(s.received.size() == 1);  // refused at the initiate response, before any segment
 }

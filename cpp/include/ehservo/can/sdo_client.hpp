@@ -69,7 +69,8 @@ class SdoClient {
   }
 
   // Starts writing `n` bytes (n ≤ kMaxData; more is cut) to index:sub of
-  // `node`: expedited up to 4 bytes, segmented beyond.
+  // `node`: expedited for 1 to 4 bytes, segmented otherwise (an expedited
+  // request cannot indicate 0 bytes).
   void download(std::uint8_t node, std::uint16_t index, std::uint8_t sub, const std::uint8_t* data, std::size_t n,
                 Scalar timeout_s) noexcept {
     begin(node, index, sub, timeout_s, Step::kInitiateDownload);
@@ -118,10 +119,10 @@ class SdoClient {
         break;
       case Step::kInitiateDownload:
         put_address(f);
-        if (size_ <= 4) {  // expedited, size indicated: 0x23, 0x27, 0x2B, 0x2F
+        if (expedited()) {  // expedited, size indicated: 0x2F, 0x2B, 0x27, 0x23 for 1-4 bytes
           f.data[0] = static_cast<std::uint8_t>(0x23 | ((4 - size_) << 2));
           std::memcpy(&f.data[4], data_, size_);
-        } else {  // segmented, size indicated in bytes 4-7
+        } else {  // segmented, size indicated in bytes 4-7 (0 bytes too: expedited cannot say 0)
           f.data[0] = 0x21;
           canopen::put_u32(f, 4, static_cast<std::uint32_t>(size_));
         }
@@ -142,18 +143,24 @@ class SdoClient {
 
   // Hands the client a received frame: true if it was this transfer's
   // server answering (consumed), false otherwise.
+  // An abort naming another object than this transfer's is not this
+  // transfer's end (a stray one, say left over from a previous master's
+  // transfer): not consumed, the transfer goes on (and times out if nothing
+  // else comes).
   bool on_frame(const CanFrame& f) noexcept {
     if (state_ != State::kBusy || !awaiting_ || f.error || f.extended || f.remote ||
         f.id != canopen::sdo_response_cob_id(node_))
       return false;
-    awaiting_ = false;
-    if (f.dlc != 8) return protocol_error(0x05040001);
-    const std::uint8_t cs = f.data[0];
-    if (cs == 0x80) {  // the server aborted
+    if (f.dlc == 8 && f.data[0] == 0x80) {  // the server aborted, naming the transfer it ends
+      if (!address_matches(f)) return false;
+      awaiting_ = false;
       abort_code_ = canopen::get_u32(f, 4);
       state_ = State::kAborted;
       return true;
     }
+    awaiting_ = false;
+    if (f.dlc != 8) return protocol_error(0x05040001);
+    const std::uint8_t cs = f.data[0];
     switch (step_) {
       case Step::kInitiateUpload:
         if ((cs & 0xE0) != 0x40 || !address_matches(f)) return protocol_error(0x05040001);
@@ -161,7 +168,9 @@ class SdoClient {
           size_ = (cs & 0x01) ? 4 - ((cs >> 2) & 0x3) : 4;
           std::memcpy(data_, &f.data[4], size_);
           state_ = State::kDone;
-        } else {  // segmented: segments follow (size in bytes 4-7 when indicated)
+        } else {  // segmented: segments follow, the size in bytes 4-7 when indicated (s = 1)
+          indicated_ = (cs & 0x01) ? canopen::get_u32(f, 4) : kSizeNotIndicated;
+          if (indicated_ != kSizeNotIndicated && indicated_ > kMaxData) return protocol_error(0x05040005);
           offset_ = 0;
           toggle_ = 0;
           step_ = Step::kUploadSegment;
@@ -172,9 +181,13 @@ class SdoClient {
         if (((cs >> 4) & 1) != toggle_) return protocol_error(0x05030000);
         const std::size_t n = 7 - ((cs >> 1) & 0x7);
         if (offset_ + n > kMaxData) return protocol_error(0x05040005);
+        // More than the initiate response indicated, or (at the last
+        // segment) less: the length does not match (CiA 301 table 22).
+        if (indicated_ != kSizeNotIndicated && offset_ + n > indicated_) return protocol_error(0x06070012);
         std::memcpy(data_ + offset_, &f.data[1], n);
         offset_ += n;
         if (cs & 0x01) {
+          if (indicated_ != kSizeNotIndicated && offset_ != indicated_) return protocol_error(0x06070013);
           size_ = offset_;
           state_ = State::kDone;
         } else {
@@ -184,7 +197,7 @@ class SdoClient {
       }
       case Step::kInitiateDownload:
         if (cs != 0x60 || !address_matches(f)) return protocol_error(0x05040001);
-        if (size_ <= 4) {
+        if (expedited()) {
           state_ = State::kDone;
         } else {
           offset_ = 0;
@@ -233,7 +246,12 @@ class SdoClient {
     abort_code_ = 0;
     offset_ = 0;
     toggle_ = 0;
+    indicated_ = kSizeNotIndicated;
   }
+
+  // A download of 1 to 4 bytes goes in the initiate request; 0 bytes, or
+  // more than 4, segmented.
+  bool expedited() const noexcept { return size_ >= 1 && size_ <= 4; }
 
   void put_address(CanFrame& f) const noexcept {
     f.data[1] = static_cast<std::uint8_t>(index_ & 0xFF);
@@ -279,6 +297,8 @@ class SdoClient {
   std::size_t size_ = 0;
   std::size_t offset_ = 0;
   std::size_t segment_ = 0;  // bytes of the download segment in flight
+  static constexpr std::uint32_t kSizeNotIndicated = 0xFFFFFFFFu;
+  std::uint32_t indicated_ = kSizeNotIndicated;  // a segmented upload's size, as its initiate response said
 };
 
 }  // namespace ehservo
