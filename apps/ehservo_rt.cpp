@@ -16,10 +16,19 @@
 // the 0 µs CPU latency request) happens before the loop; the loop allocates
 // nothing. With --log, telemetry goes through a fixed ring to a writer
 // thread (telemetry_log.hpp): memory stays flat however long the run.
-// SIGINT, SIGTERM, SIGHUP and SIGQUIT end the loop; then the safe state goes
-// out every period until the valve reports it, within bus.shutdown_timeout_s
-// (exit 4 if it does not).
+// SIGINT, SIGTERM, SIGHUP and SIGQUIT end the loop (only the loop's thread
+// takes them; every other thread blocks them); then the safe state goes out
+// every period until the valve reports it, within supervision.safe_state_periods,
+// or the node escalates (NMT Stop to the valve, SYNC and heartbeat stopped).
+//
+// Exit status, the first that applies (kExit* below): 4 the valve did not
+// confirm its safe state (the node escalated): check the valve; 1 a run-time
+// error (the CAN interface, the telemetry file); 5 a fault latched during the
+// run, the valve confirmed safe; 0 otherwise. Before the loop: 2 usage or
+// configuration, 3 --require-rt without the privileges, 1 the CAN interface
+// or the telemetry file cannot be opened.
 #include <algorithm>
+#include <atomic>
 #include <csignal>
 #include <cstdio>
 #include <cstdlib>
@@ -29,6 +38,8 @@
 #include <optional>
 #include <string>
 #include <vector>
+
+#include <pthread.h>
 
 #include "ehservo/can/controller_node.hpp"
 #include "ehservo/can/socketcan_transport.hpp"
@@ -58,13 +69,28 @@ void operator delete(void* p, std::size_t) noexcept { std::free(p); }
 
 namespace {
 
-volatile std::sig_atomic_t g_stop = 0;
-void on_signal(int) { g_stop = 1; }
+// Set by the stop signals' handler, read by the loop: a lock-free atomic is
+// what a handler may store to (a volatile sig_atomic_t is not for threads).
+std::atomic<bool> g_stop{false};
+static_assert(std::atomic<bool>::is_always_lock_free, "the signal handler stores to it");
+void on_signal(int) { g_stop.store(true, std::memory_order_relaxed); }
+constexpr int kStopSignals[] = {SIGINT, SIGTERM, SIGHUP, SIGQUIT};
 
-constexpr int kExitUsage = 2;
+// The stop signals as a set, to block in every thread but the loop's.
+sigset_t stop_signals() {
+  sigset_t set;
+  sigemptyset(&set);
+  for (const int signum : kStopSignals) sigaddset(&set, signum);
+  return set;
+}
+
 constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
+// Exit status, by priority at the end of a run (the header's comment).
+constexpr int kExitRuntimeError = 1;
+constexpr int kExitUsage = 2;
 constexpr int kExitNoRt = 3;
-constexpr int kExitNotConfirmed = 4;  // the valve did not report its safe state at exit
+constexpr int kExitNotConfirmed = 4;  // the valve did not report its safe state: the node escalated
+constexpr int kExitFaulted = 5;       // a fault latched during the run; the valve confirmed safe
 
 struct Options {
   std::string config;
@@ -200,7 +226,7 @@ int main(int argc, char** argv) {
     const std::string err = bus->open(interface, ids);
     if (!err.empty()) {
       std::fprintf(stderr, "ehservo-rt: error: CAN interface %s: %s\n", interface.c_str(), err.c_str());
-      return 1;
+      return kExitRuntimeError;
     }
     node.emplace(make_controller_node(rig));
   }
@@ -212,15 +238,26 @@ int main(int argc, char** argv) {
   sim_params.controller_period_s = period_s;
   sim_params.plant_substeps = std::max(1, static_cast<int>(std::lround(period_s / plant_step)));
   SampledPlant sim_plant(plant, rig.scenario.initial_state.plant_state(), sim_params);
+  // Every signal that asks a process to end ends the loop the same way: the
+  // safe state, confirmed by the valve, then exit. Blocked from here on, so
+  // the writer thread started next inherits the block; the loop's thread
+  // unblocks them once its handlers are in place (a signal sent meanwhile
+  // stays pending and is taken then).
+  const sigset_t stops = stop_signals();
+  pthread_sigmask(SIG_BLOCK, &stops, nullptr);
+  struct sigaction stop {};
+  stop.sa_handler = on_signal;
+  sigemptyset(&stop.sa_mask);
+  for (const int signum : kStopSignals) sigaction(signum, &stop, nullptr);
   // Its writer thread starts here, before SCHED_FIFO: it stays an ordinary
   // thread. Without --log it writes no file but still reports each fault as
   // it latches (stderr: the journal under systemd).
   TelemetryLog telemetry;
   {
-    const std::string err = telemetry.open(opt.log);
+    const std::string err = telemetry.open(opt.log, rig.can.supervision.safe_state_periods);
     if (!err.empty()) {
       std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry: %s\n", err.c_str());
-      return 1;
+      return kExitRuntimeError;
     }
   }
   auto histogram = std::make_unique<LatencyHistogram>();
@@ -236,12 +273,7 @@ int main(int argc, char** argv) {
                  why->c_str());
   }
   if (opt.require_rt && !(mem.empty() && fifo.empty())) return kExitNoRt;
-  // Every signal that asks a process to end ends the loop the same way: the
-  // safe state, confirmed by the valve, then exit.
-  struct sigaction stop {};
-  stop.sa_handler = on_signal;
-  sigemptyset(&stop.sa_mask);
-  for (const int signum : {SIGINT, SIGTERM, SIGHUP, SIGQUIT}) sigaction(signum, &stop, nullptr);
+  pthread_sigmask(SIG_UNBLOCK, &stops, nullptr);
   std::printf("ehservo-rt: %s, controller %s (%s), %.0f us period, %s, predicted bus load %.1f %%\n",
               rig.name.c_str(), spec.key.c_str(), spec.label.c_str(), period_s * 1e6,
               opt.sim ? "plant in-process (--sim)" : ("SocketCAN " + interface).c_str(),
@@ -256,7 +288,7 @@ int main(int argc, char** argv) {
   std::uint64_t bus_errors = 0, tx_busy = 0, read_limit_hits = 0;
   std::size_t k = 0;
   NodeFrames out;
-  for (; k < periods && !g_stop; ++k) {
+  for (; k < periods && !g_stop.load(std::memory_order_relaxed) && !(node && node->escalated()); ++k) {
     const std::int64_t late = clock.wait();
     histogram->add(late);
     // Time counts the periods an overrun skipped, so timeouts see a stall.
@@ -304,6 +336,7 @@ int main(int argc, char** argv) {
       row.phase = static_cast<int>(node->phase());
       row.valve = static_cast<int>(s.valve);
       row.faults = node->faults();
+      row.safe_confirmed = node->safe_confirmed() ? static_cast<int>(node->confirmed_state()) : -1;
       row.e = s.measurement.position_m - s.reference.x;
       row.rho = d.rho;
       row.z1 = d.z1;
@@ -329,6 +362,7 @@ int main(int argc, char** argv) {
       row.phase = static_cast<int>(NodePhase::kRunning);
       row.valve = static_cast<int>(cia408::ValveState::kActive);
       row.faults = 0;
+      row.safe_confirmed = -1;
       row.e = sim_plant.state().position() - r.x;
       row.rho = d.rho;
       row.z1 = d.z1;
@@ -342,14 +376,16 @@ int main(int argc, char** argv) {
   g_counting = false;
   std::printf("heap allocations in the loop: %llu\n", g_allocations.load());
 #endif
-  // Shutdown: the safe state every period, until the valve's status word
-  // reports it or shutdown_timeout_s has passed; a frame the queue refuses
-  // waits for room (POLLOUT) within that time.
+  // Shutdown: the safe state every period until the valve's status word
+  // reports it, or the node escalates, which it does within
+  // safe_state_periods of its first safe RPDO; a frame the queue refuses
+  // waits for room (POLLOUT) within a period.
   bool confirmed = true;
+  const bool stopped_by_signal = g_stop.load(std::memory_order_relaxed);
   if (node) {
     node->stop();
-    const std::int64_t deadline = monotonic_ns() + static_cast<std::int64_t>(rig.can.bus.shutdown_timeout_s * 1e9);
-    while (!node->safe_confirmed() && monotonic_ns() < deadline) {
+    for (int i = 0; i <= rig.can.supervision.safe_state_periods + 1 && !node->safe_confirmed() && !node->escalated();
+         ++i) {
       clock.wait();
       const Scalar t = static_cast<Scalar>(clock.elapsed_periods() - 1) * period_s;
       CanFrame f;
@@ -358,13 +394,14 @@ int main(int argc, char** argv) {
       out.clear();
       node->tick(t, out);
       for (const CanFrame& frame : out) {
+        const std::int64_t deadline = monotonic_ns() + period_ns;
         while (bus->write(frame) == TransportStatus::kBusy) {
           const std::int64_t left_ns = deadline - monotonic_ns();
           if (left_ns <= 0) break;
           // POLLOUT follows the socket's send buffer, ENOBUFS the interface's
           // queue: poll may return at once with the queue still full, so each
           // retry also sleeps a quarter period (never a busy loop at SCHED_FIFO).
-          bus->wait_writable(static_cast<int>(std::min(left_ns, period_ns) / 1000000));
+          bus->wait_writable(static_cast<int>(left_ns / 1000000));
           const std::int64_t pause = std::min(left_ns, period_ns / 4);
           const timespec ts{static_cast<time_t>(pause / 1000000000LL), static_cast<long>(pause % 1000000000LL)};
           clock_nanosleep(CLOCK_MONOTONIC, 0, &ts, nullptr);
@@ -373,12 +410,20 @@ int main(int argc, char** argv) {
     }
     confirmed = node->safe_confirmed();
   }
-  std::printf("ehservo-rt: %s after %zu periods%s%s%s\n", g_stop ? "stopped by signal" : "done", k,
+  std::printf("ehservo-rt: %s after %zu periods%s%s%s\n",
+              stopped_by_signal ? "stopped by signal" : (node && node->escalated() ? "escalated" : "done"), k,
               node && confirmed ? ", the valve reports its safe state (" : "",
               node && confirmed ? cia408::name(node->confirmed_state()) : "", node && confirmed ? ")" : "");
-  if (!confirmed)
-    std::fprintf(stderr, "ehservo-rt: error: the valve did not report its safe state within %g s "
-                         "(bus.shutdown_timeout_s): it may still be open; check it\n", rig.can.bus.shutdown_timeout_s);
+  if (!confirmed) {
+    const DeviceParams& valve = rig.can.valve.device;
+    std::fprintf(stderr,
+                 "ehservo-rt: error: the valve did not report its safe state in answer to the safe RPDO within %d "
+                 "periods (supervision.safe_state_periods), or left it; it last reported %s. Escalated: NMT Stop sent "
+                 "to it, SYNC and heartbeat stopped, so its heartbeat consumer (%g s) must centre its spool: it may "
+                 "still be open; check it\n",
+                 rig.can.supervision.safe_state_periods, cia408::name(node->sample().valve),
+                 valve.consumer_heartbeat_time_s);
+  }
   print_latency(*histogram, clock, period_s * 1e6);
   if (node) {
     const NodeCounters& c = node->counters();
@@ -410,17 +455,15 @@ int main(int argc, char** argv) {
       std::printf("\n");
     }
   }
-  {
-    const std::string err = telemetry.close();
-    if (!err.empty()) {
-      std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry: %s\n", err.c_str());
-      return 1;
-    }
-  }
-  if (logging) {
+  const std::string telemetry_error = telemetry.close();
+  if (!telemetry_error.empty())
+    std::fprintf(stderr, "ehservo-rt: error: cannot write telemetry: %s\n", telemetry_error.c_str());
+  else if (logging)
     std::printf("telemetry: %llu rows written to %s, %llu dropped (the writer fell behind)\n",
                 static_cast<unsigned long long>(telemetry.written()), opt.log.c_str(),
                 static_cast<unsigned long long>(telemetry.dropped()));
-  }
-  return confirmed ? 0 : kExitNotConfirmed;
+  if (!confirmed) return kExitNotConfirmed;  // first: a valve that may still be open outranks everything
+  if (!telemetry_error.empty()) return kExitRuntimeError;
+  if (node && node->counters().faults > 0) return kExitFaulted;
+  return 0;
 }

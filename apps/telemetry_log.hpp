@@ -4,12 +4,18 @@
 // the ring cannot take (the writer fell behind by a whole ring) is counted
 // and reported, never waited for. The file is FILE.partial until close()
 // has written the last row, then renamed to FILE. With no file the thread
-// still runs: it reports each fault on stderr as it latches (the node's
-// fault mask gaining a bit), which the real-time loop must not do itself.
+// still runs: it reports on stderr each fault as it latches (the node's
+// fault mask gaining a bit) and the valve's answer to the safe state, which
+// the real-time loop must not do itself. The writer blocks every signal:
+// the stop signals are the loop's to take (ehservo_rt.cpp blocks them before
+// starting it too, so none reaches the writer in its first instructions).
 #pragma once
+
+#include <pthread.h>
 
 #include <atomic>
 #include <cerrno>
+#include <csignal>
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
@@ -24,6 +30,7 @@
 struct TelemetryRow {
   double t, t_run, x1d, x1, x2, p1, p2, u, e, rho, z1, z2, z3, latency_us;
   int phase, valve;
+  int safe_confirmed;  // the cia408::ValveState that confirmed the safe state, -1 none (not in the CSV)
   std::uint64_t faults;
 };
 
@@ -45,15 +52,22 @@ class TelemetryLog {
   }
 
   // Setup: opens PATH.partial (none for an empty PATH), allocates the ring,
-  // starts the writer. "" on success, else what failed.
-  std::string open(const std::string& path) {
+  // starts the writer. safe_state_periods: the rig's, for the messages. ""
+  // on success, else what failed.
+  std::string open(const std::string& path, int safe_state_periods) {
     path_ = path;
+    safe_state_periods_ = safe_state_periods;
     if (!path.empty()) {
       file_ = std::fopen((path + ".partial").c_str(), "w");
       if (!file_) return path + ".partial: " + std::strerror(errno);
       std::fprintf(file_, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,e_m,rho_m,z1,z2,z3,latency_us\n");
     }
-    writer_ = std::thread([this] { drain_until_closed(); });
+    writer_ = std::thread([this] {
+      sigset_t all;
+      sigfillset(&all);
+      pthread_sigmask(SIG_BLOCK, &all, nullptr);
+      drain_until_closed();
+    });
     return {};
   }
 
@@ -95,14 +109,28 @@ class TelemetryLog {
   }
 
   void report_faults(const TelemetryRow& r) {
+    if (r.safe_confirmed != confirmed_) {
+      if (r.safe_confirmed >= 0)
+        std::fprintf(stderr, "ehservo-rt: t = %.3f s: the valve reports its safe state (%s)\n", r.t,
+                     ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.safe_confirmed)));
+      confirmed_ = r.safe_confirmed;
+    }
     if (r.faults == faults_) return;  // the common row: nothing new
     const std::uint64_t latched = r.faults & ~faults_;
     if (r.faults == 0) std::fprintf(stderr, "ehservo-rt: t = %.3f s: faults reset\n", r.t);
     faults_ = r.faults;
-    for (int i = 0; i < ehservo::kNodeFaultCount; ++i)
-      if (latched & ehservo::fault_bit(i))
-        std::fprintf(stderr, "ehservo-rt: t = %.3f s: fault latched: %s (EMCY 0x%04X); the valve is held safe\n", r.t,
-                     ehservo::kNodeFaults[i].name, ehservo::kNodeFaults[i].emcy_code);
+    for (int i = 0; i < ehservo::kNodeFaultCount; ++i) {
+      if (!(latched & ehservo::fault_bit(i))) continue;
+      if (i == ehservo::kFaultSafeStateNotConfirmed)
+        std::fprintf(stderr, "ehservo-rt: t = %.3f s: fault latched: %s (EMCY 0x%04X): the valve did not report its "
+                     "safe state within %d periods, or left it; escalated: NMT Stop sent to it, SYNC and heartbeat "
+                     "stopped\n", r.t, ehservo::kNodeFaults[i].name, ehservo::kNodeFaults[i].emcy_code,
+                     safe_state_periods_);
+      else
+        std::fprintf(stderr, "ehservo-rt: t = %.3f s: fault latched: %s (EMCY 0x%04X); the safe state commanded, "
+                     "the valve to confirm it within %d periods\n", r.t, ehservo::kNodeFaults[i].name,
+                     ehservo::kNodeFaults[i].emcy_code, safe_state_periods_);
+    }
   }
 
   void write(const TelemetryRow& r) {
@@ -122,4 +150,6 @@ class TelemetryLog {
   std::atomic<std::uint64_t> dropped_{0};
   std::uint64_t written_ = 0;  // the writer's; read after close()
   std::uint64_t faults_ = 0;   // the writer's: the fault mask of the last row
+  int confirmed_ = -1;         // the writer's: the safe_confirmed of the last row
+  int safe_state_periods_ = 0;
 };

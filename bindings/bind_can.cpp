@@ -75,25 +75,23 @@ void bind_can(py::module_& m) {
             return frames_list(out);
           },
           py::arg("t_s"), "One SYNC period: returns the frames to send, in order.")
-      .def(
-          "safe_state",
-          [](ControllerNode& n) {
-            NodeFrames out;
-            n.safe_state(out);
-            return frames_list(out);
-          },
-          "The frames that leave the valve safe (setpoint 0, control word DISABLED).")
       .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"),
-           "Explicit reset of latched faults (in the safe phase only): the next tick sends the error-reset EMCY and "
-           "starts over from NMT start.")
+           "Explicit reset of latched faults (in the safe phase only, never after stop() or an escalation): the next "
+           "tick sends the error-reset EMCY and starts over from the start-up (the valve confirmed DISABLED, every "
+           "device reset and configured again).")
       .def("stop", &ControllerNode::stop,
-           "The process is ending: every tick sends the safe state from now on; safe_confirmed tells once the "
-           "valve reports DISABLED.")
-      .def_property_readonly("safe_confirmed", &ControllerNode::safe_confirmed)
+           "The process is ending: from the next tick the node is safe; safe_confirmed tells once the valve reports "
+           "its power stage off in answer, escalated that it did not within supervision.safe_state_periods.")
+      .def_property_readonly("safe_confirmed", &ControllerNode::safe_confirmed,
+                             "The valve has reported its power stage off in answer to the safe RPDO since the node "
+                             "entered the safe phase.")
       .def_property_readonly(
           "confirmed_state", [](const ControllerNode& n) { return cia408::name(n.confirmed_state()); },
-          "The valve state that confirmed the safe state after stop() (INIT, DISABLED or FAULT_DISABLED; UNKNOWN: "
+          "The valve state that confirmed the safe state (NOT_READY, INIT, DISABLED or FAULT_DISABLED; UNKNOWN: "
           "none yet).")
+      .def_property_readonly("escalated", &ControllerNode::escalated,
+                             "The valve did not confirm the safe state, or left it: the node sent it NMT Stop and "
+                             "produces no SYNC and no heartbeat any more, so that every device's own watchdog trips.")
       .def(
           "configuration_failure",
           [](const ControllerNode& n, const std::string& device) -> py::object {
@@ -157,9 +155,11 @@ void bind_can(py::module_& m) {
                                d["discarded"] = c.discarded;
                                d["device_emcy"] = c.device_emcy;
                                d["read_errors"] = c.read_errors;
+                               d["nmt_resets"] = c.nmt_resets;
                                d["nmt_starts"] = c.nmt_starts;
+                               d["nmt_stops"] = c.nmt_stops;
                                d["sdo_transfers"] = c.sdo_transfers;
-                               d["sdo_retries"] = c.sdo_retries;
+                               d["sdo_stray"] = c.sdo_stray;
                                d["emcy_sent"] = c.emcy_sent;
                                d["faults"] = c.faults;
                                d["syncs"] = c.syncs;

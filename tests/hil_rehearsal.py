@@ -12,6 +12,13 @@ the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
    send EMCY 0x8130.
 3. stop_controller (SIGTERM, then SIGHUP): the controller is stopped while running;
    it must send the safe state until the rig's valve reports DISABLED, and exit 0.
+4. restart_controller: the controller is killed while running and a new one started
+   at once, inside the valve's consumer time: the new one must take the valve out of
+   ACTIVE with its first SYNC, reset and configure every device again and walk the
+   valve up DISABLED, HOLD, ACTIVE, the valve applying no setpoint meanwhile.
+5. unconfirmed_with_a_failing_log: the rig killed under a controller whose telemetry
+   file cannot be renamed at the end: the unconfirmed valve (exit 4) outranks the
+   telemetry error (exit 1).
 
 Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
 """
@@ -33,9 +40,9 @@ import can
 
 BIN = Path(sys.executable).parent
 EHSERVO, EHSERVO_RT = str(BIN / "ehservo"), str(BIN / "ehservo-rt")
-VALVE_RPDO, VALVE_TPDO, SYNC = 0x210, 0x190, 0x080
-SAFE_CONTROL_WORD, ACTIVE_CONTROL_WORD = 0x0001, 0x0007
-STATUS_DISABLED = 0x9
+VALVE_RPDO, VALVE_TPDO, SYNC, NMT = 0x210, 0x190, 0x080, 0x000
+SAFE_CONTROL_WORD, HOLD_CONTROL_WORD, ACTIVE_CONTROL_WORD = 0x0001, 0x0003, 0x0007
+STATUS_DISABLED, STATUS_ACTIVE = 0x9, 0xF
 
 
 class BusRecorder:
@@ -90,6 +97,10 @@ def start_rig(rig: Path, log: Path | None = None) -> subprocess.Popen:
 def start_controller(rig: Path, duration_s: float, telemetry: Path) -> subprocess.Popen:
     return subprocess.Popen([EHSERVO_RT, "--config", str(rig), "--can", "vcan0", "--duration", str(duration_s),
                              "--log", str(telemetry)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def spool(data: bytes) -> int:
+    return setpoint(data)  # the valve's TPDO carries its actual spool where the RPDO carries the setpoint
 
 
 def rig_ready(recorder: BusRecorder, rig_node_ids, timeout_s: float) -> bool:
@@ -217,6 +228,99 @@ def stop_controller(rig: Path, results: Path, node_ids, track_s: float, signum: 
     }
 
 
+def restart_controller(rig: Path, results: Path, node_ids, track_s: float, controller_id: int) -> dict:
+    """Controller A killed while running, controller B started at once; judged from the bus record: B's frames
+    are those after A's death (both are node `controller_id`)."""
+    recorder = BusRecorder(results / "bus_restart_controller.asc")
+    rig_proc = start_rig(rig)
+    b = None
+    try:
+        ready = rig_ready(recorder, node_ids, 120)
+        a = start_controller(rig, 600.0, results / "telemetry_restart_a.csv")
+        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        time.sleep(track_s)
+        a.send_signal(signal.SIGKILL)
+        a.wait()
+        killed = time.time()
+        b = start_controller(rig, 600.0, results / "telemetry_restart_b.csv")
+        b_running = recorder.wait_for(lambda f: f[0] > killed and f[1] == VALVE_RPDO
+                                      and control_word(f[2]) == ACTIVE_CONTROL_WORD, 120)
+        time.sleep(1.0)
+        b.send_signal(signal.SIGTERM)
+        b_out, _ = b.communicate(timeout=60)
+        time.sleep(1.0)  # the rig answers the last SYNC
+        rig_proc.send_signal(signal.SIGINT)
+        rig_out, _ = rig_proc.communicate(timeout=60)
+    finally:
+        for p in (rig_proc, b):
+            if p is not None and p.poll() is None:
+                p.kill()
+        recorder.close()
+    frames = recorder.frames
+    before = [f for f in frames if f[0] <= killed]
+    after = [f for f in frames if f[0] > killed]
+    a_last_valve = next((f for f in reversed(before) if f[1] == VALVE_TPDO), None)
+    b_boot = next((i for i, f in enumerate(after) if f[1] == 0x700 + controller_id and f[2] == b"\x00"), None)
+    b_frames = after[b_boot:] if b_boot is not None else []
+    syncs = [i for i, f in enumerate(b_frames) if f[1] == SYNC]
+    rpdos = [(i, control_word(f[2]), setpoint(f[2])) for i, f in enumerate(b_frames) if f[1] == VALVE_RPDO]
+    first_active = next((i for i, w, _ in rpdos if w == ACTIVE_CONTROL_WORD), None)
+    words_before_active = [w for i, w, _ in rpdos if first_active is None or i < first_active]
+    # the valve's TPDOs from B's second SYNC on (the first answers B's first SYNC) to B's first ACTIVE RPDO
+    second_sync = syncs[1] if len(syncs) > 1 else None
+    valve_until_active = [(control_word(f[2]) & 0xF, spool(f[2])) for i, f in enumerate(b_frames)
+                          if f[1] == VALVE_TPDO and second_sync is not None and second_sync < i
+                          and (first_active is None or i < first_active)]
+    nmt = [(i, f[2][0], f[2][1]) for i, f in enumerate(b_frames) if f[1] == NMT]
+    return {
+        "rig_ready": ready,
+        "controller_reached_running": running,
+        "restarted_reached_running": b_running,
+        "valve_active_when_killed": a_last_valve is not None and control_word(a_last_valve[2]) & 0xF == STATUS_ACTIVE,
+        "silence_before_restart_s": b_frames[0][0] - max(f[0] for f in before if f[1] == 0x700 + controller_id)
+        if b_frames else None,
+        "first_rpdo": rpdos[0][1:] if rpdos else None,
+        "first_rpdo_before_first_sync": bool(rpdos and syncs and rpdos[0][0] < syncs[0]),
+        "rpdo_every_period": bool(syncs) and all(
+            any(lo < i < hi for i, _, _ in rpdos) for lo, hi in zip([-1] + syncs[:-1], syncs)),
+        "words_before_active": sorted(set(words_before_active)),
+        "disabled_then_hold_before_active": HOLD_CONTROL_WORD in words_before_active
+        and words_before_active.index(SAFE_CONTROL_WORD) < words_before_active.index(HOLD_CONTROL_WORD),
+        "valve_states_until_active": sorted({state for state, _ in valve_until_active}),
+        "valve_spool_until_active": sorted({counts for _, counts in valve_until_active}),
+        "valve_tpdos_until_active": len(valve_until_active),
+        "nmt_commands": nmt,
+        "resets_after_a_sync": bool(syncs) and all(i > syncs[0] for i, command, _ in nmt if command == 0x82),
+        "valve_consumer_tripped": any(f[1] == 0x080 + node_ids[0] and f[2][:2] == b"\x30\x81" for f in frames),
+        "restarted_exit": b.returncode if b is not None else None,
+        "restarted_output": b_out,
+        "rig_output": rig_out,
+    }
+
+
+def unconfirmed_with_a_failing_log(rig: Path, results: Path, node_ids) -> dict:
+    """The rig killed under a controller whose telemetry FILE is a non-empty directory: FILE.partial is
+    written, its rename onto FILE fails at the end, after the valve went unconfirmed."""
+    recorder = BusRecorder(results / "bus_unconfirmed_with_a_failing_log.asc")
+    log = results / "log_is_a_directory"
+    log.mkdir(exist_ok=True)
+    (log / "keep").write_text("a file, so that the directory is not empty\n")
+    rig_proc = start_rig(rig)
+    try:
+        ready = rig_ready(recorder, node_ids, 120)
+        rt = start_controller(rig, 600.0, log)
+        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        rig_proc.send_signal(signal.SIGKILL)
+        rig_proc.wait()
+        rt_out, _ = rt.communicate(timeout=120)
+    finally:
+        if rig_proc.poll() is None:
+            rig_proc.kill()
+        recorder.close()
+    return {"rig_ready": ready, "controller_reached_running": running, "controller_exit": rt.returncode,
+            "controller_output": rt_out}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rig", type=Path, required=True)
@@ -234,6 +338,9 @@ def main() -> int:
                                            can_map["bus"]["controller_node_id"]),
         "stop_controller": {name: stop_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0),
                                                   getattr(signal, name)) for name in ("SIGTERM", "SIGHUP")},
+        "restart_controller": restart_controller(args.rig, args.results, node_ids, min(args.track_s, 2.0),
+                                                 can_map["bus"]["controller_node_id"]),
+        "unconfirmed_with_a_failing_log": unconfirmed_with_a_failing_log(args.rig, args.results, node_ids),
         "wall_s": time.monotonic() - started,
         "in_vm": os.environ.get("VCAN_VM") == "1",
     }

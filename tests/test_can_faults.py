@@ -40,10 +40,14 @@ EMCY_CLASS = {"heartbeat": (0x8130, 0x11), "stale": (0x8250, 0x11), "not_operati
               "valve_not_active": (0xFF02, 0x21), "error_passive": (0x8120, 0x11), "bus_off": (0x8140, 0x11),
               "enable_timeout": (0xFF03, 0x81), "transport": (0x8110, 0x11), "command_not_finite": (0x6100, 0x01),
               "stall": (0x8110, 0x11), "spool_following": (0xFF04, 0x21), "position_following": (0xFF05, 0x81),
-              "configuration": (0xFF06, 0x81)}
+              "configuration": (0xFF06, 0x81), "safe_state_not_confirmed": (0xFF07, 0x21)}
 DEVICE_OF = {"valve": "valve", "position": "position_sensor", "p1": "pressure_p1", "p2": "pressure_p2"}
-# The first running tick of a run without faults: after the devices' configuration by SDO and the valve's walk.
-RUNNING_FROM = int(np.argmax(run_in_process(RIG, 0.1)["phase"] == "running"))
+# A run without faults: the valve confirmed DISABLED (step 1 of controller_node.hpp's start-up), the devices
+# released to be configured at CONFIGURING_FROM, running from RUNNING_FROM after the valve's walk.
+_CLEAN = run_in_process(RIG, 0.1)["phase"]
+CONFIGURING_FROM = int(np.argmax(_CLEAN == "configuring"))
+RUNNING_FROM = int(np.argmax(_CLEAN == "running"))
+STARTING = ["startup", "configuring", "enabling"]
 
 
 def emcy_class(fault):
@@ -118,21 +122,22 @@ def position_following_bound(result, fault):
 
 
 def boot_time_bound(result, fault):
-    """A device that never answers: its device type is asked for again at every SDO timeout, until the first
-    tick more than boot_time_s after the start (CiA 302-2's boot time): tick boot_time_s / period + 1,
+    """A device that never answers: reset (it was not heard booting), it never sends its boot-up, and fails at
+    the first tick more than boot_time_s after the start (CiA 302-2's boot time): tick boot_time_s / period + 1,
     exactly. Its heartbeat is not watched before it is configured, so nothing else latches."""
     n = periods(MAP["bus"]["boot_time_s"])
     return n + 1, n + 1
 
 
 def configuration_step_bound(index, subindex=0):
-    """A device whose start-up configuration fails at one object: the node sends one SDO transfer per device
-    per tick, step n of the plan (can/device_configuration.hpp: 0x1000, 0x1018.1, 0x1018.2, 0x1017, ...)
-    with tick n; the answer, received at tick n + 1, refuses to enable there, exactly."""
+    """A device whose start-up configuration fails at one object: from the tick the devices are released
+    (CONFIGURING_FROM), the node sends one SDO transfer per device per tick, step n of the plan
+    (can/device_configuration.hpp: 0x1000, 0x1018.1, 0x1018.2, 0x1017, ...) with tick CONFIGURING_FROM + n;
+    the answer, received at the next tick, refuses to enable there, exactly."""
     plan = [(0x1000, 0), (0x1018, 1), (0x1018, 2), (0x1017, 0)]
 
     def bound(result, fault):
-        k = plan.index((index, subindex)) + 1
+        k = CONFIGURING_FROM + plan.index((index, subindex)) + 1
         return k, k
 
     return bound
@@ -222,7 +227,7 @@ def test_fault_is_detected_in_time_and_latches_the_safe_state(fault, kw, duratio
     if fault != "enable_timeout" and not fault.startswith("configuration"):
         assert np.all(phase[RUNNING_FROM:k] == "running") and np.all(cw[RUNNING_FROM:k] == ACTIVE)
     else:
-        assert np.all(np.isin(phase[:k], ["configuring", "enabling"]))
+        assert np.all(np.isin(phase[:k], STARTING))
     # from the detection tick on: the safe state, every tick, latched
     assert np.all(phase[k:] == "safe")
     assert np.all(cw[k:] == SAFE) and np.all(sp[k:] == 0)
@@ -357,11 +362,15 @@ def test_after_reset_with_the_cause_gone_the_node_runs_again(fault, kw, reset):
     assert phase[r - 1] == "safe" and cw[r - 1] == SAFE  # latched up to the reset
     assert result["faults_trace"][r - 1] == sorted([fault] + ALSO.get(fault, []), key=FAULT_BITS.get)
     start = r + int(np.argmax(phase[r:] == "running"))
-    walk = [0x0009, 0x0003, 0x0007] if fault == "valve_fault" else [0x0003, 0x0007]  # R edge first if faulted
-    heartbeat = periods(max(MAP[d]["heartbeat_period_s"] for d in DEVICE_OF.values()))
-    assert start <= r + RUNNING_FROM + heartbeat + 2  # configured again, then each OPERATIONAL heartbeat
-    assert np.all(np.isin(phase[r:start], ["configuring", "enabling"])) and np.all(phase[start:] == "running")
-    assert [c for c in cw[r:start] if c >= 0] == walk and np.all(cw[start:] == ACTIVE)
+    # DISABLED until the devices are reset and configured again, the R edge if the valve faulted, HOLD, then
+    # ACTIVE only from the first running tick on
+    walk = [0x0001, 0x0009, 0x0003] if fault == "valve_fault" else [0x0001, 0x0003]
+    assert start <= r + RUNNING_FROM + 2  # confirmed, reset, configured, started, walked up
+    assert np.all(np.isin(phase[r:start], STARTING)) and np.all(phase[start:] == "running")
+    assert np.all(cw[r:] >= 0)  # a valve RPDO every tick
+    assert [int(c) for i, c in enumerate(cw[r:start]) if i == 0 or c != cw[r + i - 1]] == walk
+    assert np.all(cw[start:] == ACTIVE)
+    assert result["counters"]["nmt_resets"] == 4  # every device OPERATIONAL: reset before its configuration
     assert result["faults"] == [] and result["counters"]["resets"] == 1
     # the fault's EMCYs, then the error reset (0x0000, error register 0) in the tick after the reset
     reported = [fault] + ALSO.get(fault, [])
@@ -386,7 +395,7 @@ def test_a_device_that_boots_after_the_controller_is_started_and_the_loop_runs(b
     boot = rig.heartbeats["pressure_p2"][0]
     assert boot == (pytest.approx(boot_s), 0x00)  # its boot-up message, at the SYNC it was switched on
     assert result["faults"] == [] and counters["nmt_starts"] == 4  # each once it is configured, p2 after its boot
-    assert counters["sdo_retries"] == int(boot_s / (MAP["bus"]["sdo_timeout_s"] + H))  # asked again till then
+    assert counters["nmt_resets"] == 1  # not heard from when the valve was confirmed: reset (it was off)
     phase = result["phase"]
     start = int(np.argmax(phase == "running"))
     assert periods(boot_s) < start <= periods(boot_s) + RUNNING_FROM + 2  # heard it, configured it, started it
@@ -459,10 +468,13 @@ def test_an_sdo_abort_names_the_object_and_the_abort_and_stops_every_other_trans
                        "expected": round(MAP["position_sensor"]["heartbeat_period_s"] * 1000),
                        "abort_code": 0x06010002, "abort": "attempt to write a read only object"}
     rig = result["rig"]
-    assert rig.refused_writes == [(3 * H, "position_sensor", 0x1017, 0)]  # the write of tick 3, refused
+    tick = CONFIGURING_FROM + 3  # its fourth step
+    assert rig.refused_writes == [(tick * H, "position_sensor", 0x1017, 0)]
     [(k, *_)] = result["emcy"]
-    # from the refusing tick on the node sends no SDO request to any device: the safe state only
-    assert rig.sdo_requests and all(t < (k - 0.5) * H for t, *_ in rig.sdo_requests), rig.sdo_requests[-4:]
+    # from the refusing tick on the node sends no SDO request to any device but the read of the valve's status
+    # word that confirms its safe state
+    after = [(t, cob, d[:4]) for t, cob, d in rig.sdo_requests if t > (k - 0.5) * H]
+    assert rig.sdo_requests and after == [((k + 1) * H, 0x600 + MAP["valve"]["node_id"], bytes([0x40, 0x41, 0x60, 0]))]
     assert result["counters"]["nmt_starts"] == 0 and rig.valve_state == "INIT"
 
 
@@ -486,15 +498,172 @@ def test_stop_while_running_is_confirmed_by_the_status_answering_the_sync_after_
     assert result["node"].confirmed_state == "DISABLED" and result["faults"] == []
 
 
-def test_stop_after_a_refused_configuration_is_confirmed_by_reading_the_valves_status_word_by_sdo():
+def test_a_refused_configuration_is_confirmed_safe_by_reading_the_valves_status_word_by_sdo():
     # The review's case: the valve, left PRE-OPERATIONAL, sends no TPDO, and ehservo-rt said "it may still
-    # be open" (exit 4) about a valve that was never enabled.
+    # be open" (exit 4) about a valve that was never enabled. Now kSafe reads it whatever ended the run.
     result = run_in_process(RIG, 0.1, faults=["identity:valve=0x0000ABCD@0"], stop_s=0.05)
-    k = periods(0.05)
+    [(k, *_)] = result["emcy"]  # the refusing tick: the first safe RPDO
     valve_sdo = 0x600 + MAP["valve"]["node_id"]
     reads = [(t, d) for t, cob, d in result["rig"].sdo_requests if cob == valve_sdo and t > k * H - H / 2]
-    # asked for after the SYNC of the first safe tick: an expedited upload of 0x6041.0
-    assert reads and periods(reads[0][0]) == k + 1 and reads[0][1][:4] == bytes([0x40, 0x41, 0x60, 0x00])
+    # asked for after the SYNC of the first safe tick: an expedited upload of 0x6041.0, once
+    assert [periods(t) for t, _ in reads] == [k + 1] and reads[0][1][:4] == bytes([0x40, 0x41, 0x60, 0x00])
     confirmed = result["safe_confirmed"]  # the answer, received at tick k + 2, judged in that tick
-    assert not confirmed[:k + 3].any() and confirmed[k + 3:].all()
+    assert not confirmed[:k + 3].any() and confirmed[k + 3:].all()  # and the stop at 0.05 s leaves it so
     assert result["node"].confirmed_state == "INIT" and result["rig"].valve_state == "INIT"
+
+
+# -- a restarted master, devices rebooting, a valve that does not obey (issue 17) ----------------------------
+
+
+def collapsed(words):
+    """The control words in order, each run of repeats as one."""
+    return [int(w) for i, w in enumerate(words) if i == 0 or w != words[i - 1]]
+
+
+# The rig runs lock-step with SYNC: while no node runs, no SYNC comes and its plant and its records stand
+# still (its records are indexed by SYNC, the loop's arrays by tick); its heartbeat consumers run on the
+# loop's clock all the same. So after a kill at tick K and a restart at tick B, the rig's SYNC K is B's first.
+
+
+@pytest.mark.parametrize("dead_s", [0.057, 0.100])
+def test_a_master_killed_and_restarted_inside_the_consumer_time_takes_the_valve_out_of_active_at_once(dead_s):
+    # The issue as measured in the VM: for the 39 SYNCs before the new instance's first RPDO the valve stayed
+    # ACTIVE at the dead instance's last setpoint and the piston moved 94 mm; the new instance's first RPDO
+    # was ACTIVE, and its boot-up and heartbeats kept the valve's consumer from tripping.
+    kill = 1.01  # just after a heartbeat of the node's (1.0 s): 100 ms dead stays within the 150 ms consumer time
+    result = run_in_process(RIG, kill + dead_s + 0.5, restarts=[(kill, kill + dead_s)])
+    phase, cw, rig = result["phase"], result["control_word"], result["rig"]
+    a, b = periods(kill), periods(kill + dead_s)  # the dead node's last tick + 1, the new node's first tick
+    assert phase[a - 1] == "running" and np.all(phase[a:b] == "dead")
+    assert rig.valve_states[a - 1] == "ACTIVE" and rig.trace[a - 1][2] != 0  # its last setpoint, held
+    assert rig.consumer_trips == []  # back within the valve's consumer time: it never tripped
+    # B's first tick: the valve DISABLED, setpoint 0, actuated at B's first SYNC (the rig's SYNC a)
+    assert cw[b] == SAFE and result["setpoint_counts"][b] == 0
+    assert rig.valve_states[a] == "DISABLED"  # out of ACTIVE within B's first period
+    active = b + int(np.argmax(cw[b:] == ACTIVE))
+    assert np.all(cw[b:] >= 0)  # a valve RPDO every tick from B's first SYNC on
+    assert collapsed(cw[b:active + 1]) == [SAFE, 0x0003, ACTIVE]  # DISABLED, HOLD, then ACTIVE when running
+    assert np.all(phase[active:] == "running") and result["faults"] == []
+    # the valve applied no command from B's first SYNC until B enabled it: the spool centred, u = 0
+    enabled = a + active - b  # the rig's SYNC of B's first ACTIVE RPDO
+    assert all(u == 0 for _, _, u in rig.trace[a:enabled])
+    assert set(rig.valve_states[a:enabled]) <= {"DISABLED", "HOLD"}
+    # every device was OPERATIONAL as A left it: reset (communication) after the valve confirmed, then
+    # configured again in PRE-OPERATIONAL (every SDO request lies between its boot-up and its NMT start)
+    assert sorted(d for _, d, command in rig.nmt_resets if command == 0x82) == sorted(DEVICE_OF.values())
+    assert result["nodes"][-1].counters["nmt_resets"] == 4
+    assert np.abs(result["e"][active + periods(0.1):]).max() < 0.5e-3  # tracking again
+
+
+def test_a_master_restarted_after_the_valves_consumer_tripped_resets_its_fault_and_runs():
+    # The valve's own watchdog, as the node configured it: FAULT_HOLD (0x2100 = 1), staying OPERATIONAL
+    # (0x1029.1 = no change), so the new node's safe RPDO and its status still flow.
+    result = run_in_process(RIG, 1.9, restarts=[(1.0, 1.4)])
+    rig, cw = result["rig"], result["control_word"]
+    a, b = periods(1.0), periods(1.4)
+    trips = {device for _, device, *_ in rig.consumer_trips}
+    assert trips == set(DEVICE_OF.values())
+    assert rig.valve_states[a - 1] == "ACTIVE"
+    assert rig.valve_states[a] == "FAULT_DISABLED"  # tripped to FAULT_HOLD; B's DISABLED without R: power off
+    active = b + int(np.argmax(cw[b:] == ACTIVE))
+    assert collapsed(cw[b:active + 1]) == [SAFE, 0x0009, 0x0003, ACTIVE]  # the R edge, HOLD, ACTIVE
+    assert result["faults"] == [] and result["phase"][-1] == "running"
+
+
+@pytest.mark.parametrize("reaction_written, after_trip", [(True, "FAULT_HOLD"), (False, "ACTIVE")])
+def test_a_killed_master_leaves_the_valve_to_the_reaction_the_node_wrote(tmp_path, reaction_written, after_trip):
+    # And the check of it: a rig file that names no reaction object leaves the simulated valve at its factory
+    # default (0x2100 = 0: none): its consumer trips, EMCY 0x8130, and it stays ACTIVE at the dead master's u.
+    rig_path = RIG
+    if not reaction_written:
+        text = RIG.read_text().replace('scenario = "scenario.toml"', f'scenario = "{RIG.parent / "scenario.toml"}"')
+        rig_path = tmp_path / "rig.toml"
+        rig_path.write_text(text.replace("object_index = 0x2100", "object_index = 0"))
+    result = run_in_process(rig_path, 1.3, eds_dir=RIG.parent, restarts=[(1.0, 9.0)])  # dead from 1.0 s on
+    rig = result["rig"]
+    assert [(device, 0x8130) for _, device, *_ in rig.consumer_trips if device == "valve"] == [("valve", 0x8130)]
+    assert rig.valve_state == after_trip
+    assert rig.nmt["valve"] == "OPERATIONAL" and rig.nmt["pressure_p1"] == "PRE-OPERATIONAL"  # as 0x1029.1 says
+
+
+@pytest.mark.parametrize("device", list(DEVICE_OF.values()))
+def test_a_device_rebooting_while_enabling_is_configured_again_and_the_node_runs_on_its_new_data(device):
+    reboot = RUNNING_FROM - 3  # the valve's walk has begun
+    assert _CLEAN[reboot] == "enabling"
+    result = run_in_process(RIG, 0.4, faults=[f"reboot:{device}@{reboot * H}"])
+    phase, cw, rig = result["phase"], result["control_word"], result["rig"]
+    assert "configuring" in phase[reboot:reboot + 2]  # its boot-up, received the tick after, reconfigures it
+    start = int(np.argmax(phase == "running"))
+    assert start > RUNNING_FROM + 5 and result["faults"] == [] and np.all(phase[start:] == "running")
+    assert np.all(cw[reboot:start] != ACTIVE) and np.all(cw[reboot:start] >= 0)  # at most HOLD meanwhile
+    assert result["counters"]["nmt_starts"] == 5
+    # the first running tick acts on the samples of the SYNC before it, taken after the reconfiguration
+    assert result["x1"][start] == pytest.approx(rig.states[start - 1][0], abs=1e-7)
+    assert [s for _, s in rig.heartbeats[device]].count(0x00) == 2
+
+
+@pytest.mark.parametrize("device, fault", [("valve", "not_operational_valve"), ("pressure_p1", "not_operational_p1")])
+def test_a_device_rebooting_while_running_latches_and_the_valve_confirms_its_safe_state(device, fault):
+    result = run_in_process(RIG, 1.1, faults=[f"reboot:{device}@1.0"])
+    k = detection(result, fault)
+    assert k == ONSET + 1
+    confirmed = result["safe_confirmed"]
+    # the valve's TPDO answering SYNC k + 1; rebooted, it sends none, and its status word read by SDO
+    # (asked in tick k + 1, answered before k + 2, judged in it) says INIT
+    first = k + 2 if device != "valve" else k + 3
+    assert not confirmed[:first].any() and confirmed[first:].all()
+    assert result["node"].confirmed_state == ("INIT" if device == "valve" else "DISABLED")
+
+
+def test_a_valve_that_ignores_the_safe_rpdo_is_escalated_at_the_exact_tick_and_its_own_watchdog_centres_it():
+    n = MAP["supervision"]["safe_state_periods"]
+    result = run_in_process(RIG, 1.4, faults=["valve-ignores-rpdo@1.0", "implausible:pressure_p1=nan@1.0"])
+    phase, cw, rig = result["phase"], result["control_word"], result["rig"]
+    k = ONSET + 1  # implausible_p1 latched: the first safe RPDO
+    assert phase[k] == "safe" and cw[k] == SAFE
+    assert rig.valve_states[k] == "ACTIVE"  # it ignored it
+    assert np.all(phase[k:k + n] == "safe") and np.all(phase[k + n:] == "escalated")
+    assert np.all(cw[k + n:] == -1)  # no valve RPDO any more
+    assert rig.syncs == k + n  # no SYNC from the escalation's tick on
+    [stop] = [e for e in result["emcy"] if e[3] == FAULT_BITS["safe_state_not_confirmed"]]
+    assert stop[0] == k + n and stop[2] == 0xFF07 and stop[5] == n
+    assert result["node"].escalated and result["counters"]["nmt_stops"] == 1
+    assert rig.nmt["valve"] == "STOPPED"  # NMT Stop reached it
+    # no heartbeat from the node since: each device's consumer trips, the valve into FAULT_HOLD, its spool
+    # centred (u = 0 from then on, whatever it was commanded)
+    trips = {device: t for t, device, *_ in rig.consumer_trips}
+    assert set(trips) == set(DEVICE_OF.values())
+    assert rig.valve_state == "FAULT_HOLD"
+    escalated_s, beat = (k + n) * H, MAP["bus"]["heartbeat_period_s"]
+    for d, t in trips.items():  # its consumer time after the node's last heartbeat (at most a period before)
+        assert escalated_s - beat + MAP[d]["consumer_heartbeat_time_s"] < t <= escalated_s + MAP[d]["consumer_heartbeat_time_s"] + H
+
+
+def test_a_stop_with_a_valve_that_ignores_the_rpdo_escalates_instead_of_confirming():
+    n = MAP["supervision"]["safe_state_periods"]
+    result = run_in_process(RIG, 0.6, faults=["valve-ignores-rpdo@0.4"], stop_s=0.5)
+    k = periods(0.5)
+    assert not result["safe_confirmed"].any()
+    assert result["phase"][k + n - 1] == "safe" and np.all(result["phase"][k + n:] == "escalated")
+    assert result["faults"] == ["safe_state_not_confirmed"]
+
+
+def test_each_devices_boot_time_runs_from_its_own_boot_up():
+    # The issue as measured: a reboot during enabling 1.2 s after the start was refused at once (configuration
+    # not done within boot_time_s of the start), contrary to the README.
+    result = run_in_process(RIG, 1.6, faults=["valve-not-ready@0..1.3", "reboot:position_sensor@1.2"])
+    assert result["faults"] == []
+    assert result["phase"][periods(1.2)] == "enabling"
+    start = int(np.argmax(result["phase"] == "running"))
+    assert periods(1.3) < start < periods(1.3) + 10 and result["phase"][-1] == "running"
+
+
+def test_a_sensor_that_falls_silent_while_enabling_holds_the_node_until_it_answers_again():
+    # Running starts only on TPDOs answering the last SYNC: not on the sample a sensor sent before it froze.
+    frozen, resumed = RUNNING_FROM - 3, RUNNING_FROM + 20
+    result = run_in_process(RIG, 0.2, faults=[f"freeze:position_sensor@{frozen * H}..{resumed * H}"])
+    phase = result["phase"]
+    start = int(np.argmax(phase == "running"))
+    assert result["faults"] == [] and np.all(phase[frozen:start] == "enabling")
+    assert start == resumed + 1  # its TPDO answering SYNC `resumed` is received at the next tick
+    assert result["x1"][start] == pytest.approx(result["rig"].states[resumed][0], abs=1e-7)

@@ -14,12 +14,9 @@ RIG = core.load_rig(str(config_root() / "rig" / "rig.toml"))
 MAP = RIG.can_map()
 PERIOD = MAP["bus"]["sync_period_s"]
 NODES = {d: MAP[d]["node_id"] for d in ("valve", "position_sensor", "pressure_p1", "pressure_p2")}
-DISABLED, HOLD, ACTIVE = 0x9, 0xB, 0xF
-FAULT_HOLD = 0x3
-
-
-def heartbeats():
-    return [core.CanFrame(0x700 + n, bytes([0x05])) for n in NODES.values()]
+INIT, DISABLED, HOLD, ACTIVE = 0x8, 0x9, 0xB, 0xF  # status words
+FAULT_HOLD, FAULT_DISABLED = 0x3, 0x1
+ACTIVE_COMMAND = 0x7
 
 
 def valve_status(status, spool=0):
@@ -44,25 +41,6 @@ def control_word(frame):
     return struct.unpack("<Hh", frame.data)
 
 
-def sdo_answers(frames, od):
-    """What factory-fresh devices answer to the node's SDO requests (expedited, as the node's values are):
-    reads from `od` ({(node, index, sub): value}, their identity from rig.toml to start with), writes into it."""
-    out = []
-    for f in frames:
-        node = f.id - 0x600
-        if node not in NODES.values() or len(f.data) != 8:
-            continue
-        index, sub = f.data[1] | f.data[2] << 8, f.data[3]
-        if f.data[0] & 0xE0 == 0x40:
-            value = od.get((node, index, sub), 0)
-            out.append(core.CanFrame(0x580 + node, bytes([0x43]) + f.data[1:4] + struct.pack("<I", value)))
-        elif f.data[0] & 0xE0 == 0x20:
-            n = 4 - ((f.data[0] >> 2) & 3)
-            od[(node, index, sub)] = int.from_bytes(f.data[4:4 + n], "little")
-            out.append(core.CanFrame(0x580 + node, bytes([0x60]) + f.data[1:4] + bytes(4)))
-    return out
-
-
 def identities():
     od = {}
     for device, node in NODES.items():
@@ -72,45 +50,119 @@ def identities():
     return od
 
 
+class Devices:
+    """The rig's four devices as far as these tests need them, written here from CiA 301 and 408: each an
+    expedited SDO server over `od` (their identity from rig.toml, then what the node writes), in the NMT state
+    the node's commands put it in (a reset sends the boot-up message with its next heartbeat); the valve's
+    state follows the control word of an RPDO it consumes (OPERATIONAL), at the SYNC after it."""
+
+    def __init__(self):
+        self.od = identities()
+        self.nmt = {n: 0x7F for n in NODES.values()}
+        self.boot_up_due = set(NODES.values())  # powered on: the first message of each is its boot-up
+        self.valve = INIT
+        self.control_word = None
+        self.last_word = 0
+
+    def take(self, frames):
+        """The node's frames of one tick: its SDO requests answered, its NMT commands and RPDO taken."""
+        out = []
+        for f in frames:
+            if f.id == 0x000:
+                for n in NODES.values():
+                    if f.data[1] in (0, n):
+                        self.nmt[n] = {0x01: 0x05, 0x02: 0x04, 0x80: 0x7F}.get(f.data[0], 0x7F)
+                        if f.data[0] in (0x81, 0x82):
+                            self.boot_up_due.add(n)
+            elif f.id == MAP["valve"]["rpdo_cob_id"] and self.nmt[NODES["valve"]] == 0x05:
+                self.control_word = control_word(f)[0]
+            elif f.id == 0x080 and self.control_word is not None:  # SYNC: the RPDO actuated
+                self._actuate(self.control_word)
+            elif 0x600 < f.id < 0x680 and f.id - 0x600 in NODES.values() and len(f.data) == 8:
+                out.append(self._serve(f))
+        return out
+
+    def _actuate(self, word):
+        """CiA 408: a fault state is left on a rising edge of R with D (to DISABLED), and drops to
+        FAULT_DISABLED without H; otherwise the valve takes the state the word asks for."""
+        low, rising = word & 0x7, word & 0x8 and not self.last_word & 0x8
+        if self.valve in (FAULT_HOLD, FAULT_DISABLED):
+            if rising and low & 0x1:
+                self.valve = DISABLED
+            elif low & 0x3 != 0x3:
+                self.valve = FAULT_DISABLED
+        else:
+            self.valve = {0x7: ACTIVE, 0x3: HOLD}.get(low, DISABLED if low & 1 else INIT)
+        self.last_word = word
+
+    def _serve(self, f):
+        node, index, sub = f.id - 0x600, f.data[1] | f.data[2] << 8, f.data[3]
+        if f.data[0] & 0xE0 == 0x40:
+            value = self.od.get((node, index, sub), 0)
+            return core.CanFrame(0x580 + node, bytes([0x43]) + f.data[1:4] + struct.pack("<I", value))
+        n = 4 - ((f.data[0] >> 2) & 3)
+        self.od[(node, index, sub)] = int.from_bytes(f.data[4:4 + n], "little")
+        return core.CanFrame(0x580 + node, bytes([0x60]) + f.data[1:4] + bytes(4))
+
+    def heartbeats(self):
+        frames = []
+        for n in NODES.values():
+            frames.append(core.CanFrame(0x700 + n, bytes([0x00 if n in self.boot_up_due else self.nmt[n]])))
+        self.boot_up_due.clear()
+        return frames
+
+    def tpdos(self, **values):
+        """Each OPERATIONAL device's TPDO: the valve's status, the sensors' `values` (sensors())."""
+        frames = [valve_status(self.valve)] if self.nmt[NODES["valve"]] == 0x05 else []
+        devices = ("position_sensor", "pressure_p1", "pressure_p2")
+        return frames + [f for d, f in zip(devices, sensors(**values)) if self.nmt[NODES[d]] == 0x05]
+
+
 class Loop:
-    """The node and a scripted peer: each step feeds `frames` (and the devices' answers to the SDO requests
-    of the step before, as factory-fresh devices that the node configures), then ticks."""
+    """The node and the devices: each step feeds what the devices answered to the tick before (their SDO
+    answers, heartbeats and TPDOs), then `frames`, then ticks. `data=False`: the sensors send no TPDO."""
 
     def __init__(self):
         self.node = core.ControllerNode(RIG)
+        self.devices = Devices()
         self.k = 0
-        self.od = identities()
         self.answers = []
         self.node.start(0.0)
 
-    def step(self, frames=()):
+    def step(self, frames=(), data=True, **values):
         t = self.k * PERIOD
         for f in self.answers + list(frames):
             self.node.receive(f, t)
         self.k += 1
         out = self.node.tick(t)
-        self.answers = sdo_answers(out, self.od)
+        answers = self.devices.take(out) + self.devices.heartbeats()
+        if any(f.id == 0x080 for f in out):
+            answers += [f for f in self.devices.tpdos(**values) if data or f.id == MAP["valve"]["tpdo_cob_id"]]
+        self.answers = answers
         return out
 
-    def enable(self, with_sensors=True):
-        """Configure the devices, then walk the valve up as a compliant CiA 408 device would."""
-        status = 0x8  # INIT
-        for _ in range(200):
-            out = self.step(heartbeats() + [valve_status(status)] + (sensors() if with_sensors else []))
-            if self.node.phase == "running":
+    def run_until(self, phase, data=True, limit=300):
+        for _ in range(limit):
+            out = self.step(data=data)
+            if self.node.phase == phase:
                 return out
-            cw = [control_word(f)[0] & 0xF for f in valve_rpdos(out)]
-            status = {0x1: DISABLED, 0x3: HOLD, 0x7: ACTIVE}.get(cw[-1] if cw else 0, status)
-        return out
+        raise AssertionError(f"not {phase} within {limit} ticks: {self.node.phase}, faults {self.node.faults}")
+
+    def enable(self, data=True):
+        return self.run_until("running", data=data)
 
 
 def test_runs_only_after_every_device_has_sent_data():
     loop = Loop()
-    loop.enable(with_sensors=False)
-    assert loop.node.phase == "enabling"  # valve ACTIVE, but no sensor PDO yet
-    assert all(control_word(f) == (0x7, 0) for f in valve_rpdos(loop.step(heartbeats() + [valve_status(ACTIVE)])))
-    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())
-    assert loop.node.phase == "running"
+    loop.run_until("enabling", data=False)
+    for _ in range(20):  # the valve holds, the sensors are OPERATIONAL but send nothing: no ACTIVE, not running
+        words = [control_word(f)[0] for f in valve_rpdos(loop.step(data=False))]
+        assert len(words) == 1 and words[0] != ACTIVE_COMMAND
+    assert loop.node.phase == "enabling" and loop.devices.valve == HOLD
+    loop.step()  # the sensors' TPDOs answer this tick's SYNC
+    assert loop.node.phase == "enabling"
+    out = loop.step()
+    assert loop.node.phase == "running" and control_word(valve_rpdos(out)[0])[0] == ACTIVE_COMMAND
 
 
 def test_simultaneous_faults_still_send_the_safe_state_first_and_report_every_fault():
@@ -135,17 +187,19 @@ def test_simultaneous_faults_still_send_the_safe_state_first_and_report_every_fa
     assert emcy == len(latched) == loop.node.counters["emcy_sent"]
 
 
-def test_valve_leaving_active_while_running_is_a_fault():
+def test_valve_leaving_active_while_running_is_a_fault_but_not_in_its_answer_to_the_first_running_sync():
     loop = Loop()
     loop.enable()
-    out = loop.step(heartbeats() + [valve_status(HOLD)] + sensors())
+    loop.step([valve_status(HOLD)])  # sampled at the first running SYNC: may predate the first ACTIVE
+    assert loop.node.faults == [] and loop.node.phase == "running"
+    out = loop.step([valve_status(HOLD)])
     assert loop.node.faults == ["valve_not_active"]
     assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
 
 
 def test_undecodable_valve_status_is_a_fault_in_any_phase():
     loop = Loop()
-    loop.step(heartbeats() + [valve_status(0x5)])
+    loop.step([valve_status(0x5)])
     loop.step()
     assert "valve_not_active" in loop.node.faults and loop.node.phase == "safe"
 
@@ -153,43 +207,48 @@ def test_undecodable_valve_status_is_a_fault_in_any_phase():
 def test_a_faulted_valve_is_reset_with_a_rising_edge_and_the_node_runs_again():
     loop = Loop()
     loop.enable()
-    loop.step(heartbeats() + [valve_status(FAULT_HOLD)] + sensors())
+    loop.devices.valve = FAULT_HOLD
+    loop.step([valve_status(FAULT_HOLD)])
     assert "valve_fault" in loop.node.faults
+    for _ in range(10):  # DISABLED without R: the valve drops to FAULT_DISABLED, its power stage off
+        loop.step()
+        if loop.node.safe_confirmed:
+            break
+    assert loop.node.confirmed_state == "FAULT_DISABLED"
     loop.node.reset_faults(loop.k * PERIOD)
-    starts, words = 0, []
-    for _ in range(100):  # configured again, then NMT start again
-        out = loop.step(heartbeats() + [valve_status(FAULT_HOLD)] + sensors())
-        starts += sum(f.id == 0x000 for f in out)
-        words += [control_word(f)[0] for f in valve_rpdos(out)]
-        if loop.node.phase == "enabling":
+    words = []
+    for _ in range(200):  # confirmed again, reset, configured, started, the fault reset, walked up
+        words += [control_word(f)[0] for f in valve_rpdos(loop.step())]
+        if loop.node.phase in ("running", "safe"):
             break
-    assert starts == 4
-    status = DISABLED if words and words[-1] & 0x8 else FAULT_HOLD
-    for _ in range(10):
-        out = loop.step(heartbeats() + [valve_status(status)] + sensors())
-        cw = [control_word(f)[0] for f in valve_rpdos(out)]
-        words += cw
-        if cw and cw[-1] & 0x8 and status == FAULT_HOLD:
-            status = DISABLED  # the device resets on the rising edge of R
-        elif cw:
-            status = {0x1: DISABLED, 0x3: HOLD, 0x7: ACTIVE}.get(cw[-1] & 0x7, status)
-        if loop.node.phase == "running":
-            break
-    assert 0x9 in words  # R with D: the reset edge
     assert loop.node.phase == "running" and loop.node.faults == []
+    assert 0x9 in words  # R with D: the reset edge
+    assert words.index(0x9) < words.index(0x3) < words.index(0x7)  # then HOLD, then ACTIVE
+    assert loop.node.counters["nmt_resets"] == 4 and loop.node.counters["nmt_starts"] == 8
 
 
 def test_reset_forgets_received_values_and_waits_for_fresh_data():
+    # The review's case: this test never left configuring in its 5 steps, so deleting the reset of the fresh
+    # flags passed it. Now it walks the valve up to HOLD with the sensors silent, which must not be enough.
     loop = Loop()
     loop.enable()
     for _ in range(MAP["bus"]["stale_sync_periods"] + 2):
-        loop.step(heartbeats() + [valve_status(ACTIVE)])  # sensors fall silent
+        loop.step(data=False)  # the sensors fall silent
     assert {"stale_position", "stale_p1", "stale_p2"} <= set(loop.node.faults)
+    for _ in range(10):
+        loop.step(data=False)
+    assert loop.node.safe_confirmed
     loop.node.reset_faults(loop.k * PERIOD)
-    for _ in range(5):
-        out = loop.step(heartbeats() + [valve_status(ACTIVE)])
-        assert loop.node.phase != "running"
-        assert all(control_word(f)[0] != 0x7 or control_word(f)[1] == 0 for f in valve_rpdos(out))
+    loop.run_until("enabling", data=False)
+    for _ in range(50):
+        out = loop.step(data=False)
+        assert loop.node.phase == "enabling"
+        assert all(control_word(f)[0] != ACTIVE_COMMAND for f in valve_rpdos(out))
+    assert loop.devices.valve == HOLD  # walked up as far as the node goes without data
+    loop.step(x=0.002)  # the sensors answer this tick's SYNC
+    out = loop.step(x=0.002)
+    assert loop.node.phase == "running" and control_word(valve_rpdos(out)[0])[0] == ACTIVE_COMMAND
+    assert loop.node.sample["x1_m"] == pytest.approx(0.002)
 
 
 @pytest.mark.parametrize(("u", "counts"), [(15.0, 16384), (-15.0, -16384), (5.0, 8192), (math.inf, 0)])
@@ -201,31 +260,56 @@ def test_spool_setpoint_is_clamped_to_100_percent(u, counts):
 CONTROLLER = MAP["bus"]["controller_node_id"]
 
 
-def test_boot_up_then_configuration_by_sdo_then_nmt_start_per_device_then_heartbeats_say_operational():
+def test_boot_up_then_the_valve_disabled_then_configuration_by_sdo_then_nmt_start_per_device():
     loop = Loop()
     out = loop.step()
     assert (out[0].id, out[0].data) == (0x700 + CONTROLLER, b"\x00")  # boot-up, first
+    assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]  # then the valve DISABLED, with this SYNC
+    assert not any(0x600 < f.id < 0x680 or f.id == 0x000 for f in out)  # nothing configured before it is confirmed
+    assert loop.node.nmt_state == 0x05  # it sends PDOs from its first tick on
+    out = loop.step()
+    assert not any(0x600 < f.id < 0x680 for f in out)
+    out = loop.step()  # the valve sent no TPDO (not OPERATIONAL): it consumes no setpoint either
     assert {f.id - 0x600 for f in out if 0x600 < f.id < 0x680} == set(NODES.values())  # configuring each
-    assert not any(f.id == 0x000 for f in out) and loop.node.nmt_state == 0x7F  # pre-operational meanwhile
+    assert not any(f.id == 0x000 for f in out)  # each fresh from its boot-up: nothing to reset
     starts = []
     for _ in range(100):
-        out = loop.step(heartbeats())
+        out = loop.step()
         ids = [f.id for f in out]
+        assert len(valve_rpdos(out)) == 1 and control_word(valve_rpdos(out)[0])[0] == 0x1  # every tick, DISABLED
         starts += [f.data for f in out if f.id == 0x000]
         if 0x000 in ids:
             assert ids.index(0x080) > ids.index(0x000)  # before SYNC: the device answers it at once
         if len(starts) == 4:
             break
     assert sorted(starts) == sorted(bytes([0x01, n]) for n in NODES.values())  # NMT start, by node id
-    assert loop.node.nmt_state == 0x05
     # each device was written what rig.toml says, e.g. the valve's consumer heartbeat watching the node
     valve = NODES["valve"]
-    assert loop.od[(valve, 0x1016, 1)] == CONTROLLER << 16 | round(MAP["valve"]["consumer_heartbeat_time_s"] * 1000)
-    assert loop.od[(NODES["pressure_p1"], 0x1800, 1)] == MAP["pressure_p1"]["tpdo_cob_id"]
+    od = loop.devices.od
+    assert od[(valve, 0x1016, 1)] == CONTROLLER << 16 | round(MAP["valve"]["consumer_heartbeat_time_s"] * 1000)
+    assert od[(valve, 0x1029, 1)] == 1 and od[(NODES["pressure_p2"], 0x1029, 1)] == 0  # no change; pre-operational
+    assert od[(valve, 0x2100, 0)] == MAP["valve"]["consumer_timeout_reaction"]["value"]
+    assert od[(NODES["pressure_p1"], 0x1800, 1)] == MAP["pressure_p1"]["tpdo_cob_id"]
     beats = []
     for _ in range(periods_of(MAP["bus"]["heartbeat_period_s"]) + 1):
-        beats += [f.data for f in loop.step(heartbeats()) if f.id == 0x700 + CONTROLLER]
+        beats += [f.data for f in loop.step() if f.id == 0x700 + CONTROLLER]
     assert beats == [b"\x05"]  # a heartbeat period on, with the node's state
+
+
+def test_devices_not_fresh_from_their_boot_up_are_reset_communication_after_the_sync():
+    loop = Loop()
+    loop.devices.boot_up_due.clear()  # up before the node: their boot-ups went unheard
+    loop.devices.nmt = {n: 0x05 for n in NODES.values()}  # OPERATIONAL, a previous master's
+    for _ in range(2):
+        loop.step()
+    out = loop.step()  # the valve's status answering the second SYNC says DISABLED: confirmed
+    resets = [f.data for f in out if f.id == 0x000]
+    assert sorted(resets) == sorted(bytes([0x82, n]) for n in NODES.values())
+    ids = [f.id for f in out]
+    assert all(i > ids.index(0x080) for i, f in enumerate(out) if f.id == 0x000)  # after SYNC
+    assert loop.node.counters["nmt_resets"] == 4
+    loop.enable()
+    assert loop.node.faults == []
 
 
 def periods_of(seconds):
@@ -245,9 +329,7 @@ def test_a_fault_seen_before_the_first_tick_stays_latched():
 def test_a_device_heartbeat_that_is_not_operational_while_running_is_a_fault():
     loop = Loop()
     loop.enable()
-    beats = heartbeats()
-    beats[1] = core.CanFrame(0x700 + NODES["position_sensor"], bytes([0x7F]))  # pre-operational
-    out = loop.step(beats + [valve_status(ACTIVE)] + sensors())
+    out = loop.step([core.CanFrame(0x700 + NODES["position_sensor"], bytes([0x7F]))])  # pre-operational
     assert loop.node.faults == ["not_operational_position"]
     assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
 
@@ -256,10 +338,9 @@ def test_a_device_emcy_is_a_fault_and_its_error_reset_is_not():
     loop = Loop()
     loop.enable()
     valve_emcy = 0x080 + NODES["valve"]
-    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors() + [core.CanFrame(valve_emcy, bytes(8))])
+    loop.step([core.CanFrame(valve_emcy, bytes(8))])
     assert loop.node.faults == [] and loop.node.counters["device_emcy"] == 1
-    out = loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors()
-                    + [core.CanFrame(valve_emcy, struct.pack("<HB5s", 0x3210, 0x05, bytes(5)))])
+    out = loop.step([core.CanFrame(valve_emcy, struct.pack("<HB5s", 0x3210, 0x05, bytes(5)))])
     assert loop.node.faults == ["device_emcy_valve"]
     assert loop.node.counters["device_emcy_code"]["valve"] == 0x3210
     [emcy] = [f for f in out if f.id == 0x080 + CONTROLLER]
@@ -268,14 +349,22 @@ def test_a_device_emcy_is_a_fault_and_its_error_reset_is_not():
     assert detail == 0x3210 | NODES["valve"] << 16
 
 
+@pytest.mark.parametrize("dlc", [0, 1])
+def test_an_emcy_too_short_for_its_error_code_latches_all_the_same(dlc):
+    loop = Loop()
+    loop.enable()
+    loop.step([core.CanFrame(0x080 + NODES["pressure_p1"], bytes([0x10])[:dlc])])
+    assert loop.node.faults == ["device_emcy_p1"]
+
+
 def test_reset_sends_the_error_reset_emcy_with_the_next_tick():
     loop = Loop()
     loop.enable()
-    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors(p1=float("nan")))
+    loop.step(sensors(p1=float("nan")))
     assert loop.node.faults == ["implausible_p1"] and loop.node.error_register == 0x81
     loop.node.reset_faults(loop.k * PERIOD)
     assert loop.node.error_register == 0
-    out = loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())
+    out = loop.step()
     assert [f.data for f in out if f.id == 0x080 + CONTROLLER] == [bytes(8)]  # 0x0000, register 0
     assert not any(f.id == 0x700 + CONTROLLER and f.data == b"\x00" for f in out)  # no second boot-up
 
@@ -286,7 +375,7 @@ def test_read_errors_in_a_row_latch_and_a_frame_between_them_does_not():
     loop.enable()
     for _ in range(limit - 1):
         loop.node.read_failed()
-    loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())  # frames read: the row is broken
+    loop.step()  # frames read: the row is broken
     for _ in range(limit - 1):
         loop.node.read_failed()
     assert loop.node.faults == []
@@ -298,13 +387,13 @@ def test_stop_sends_the_safe_state_until_the_valve_reports_disabled():
     loop = Loop()
     loop.enable()
     loop.node.stop()
-    out = loop.step(heartbeats() + [valve_status(ACTIVE)] + sensors())
+    out = loop.step([valve_status(ACTIVE)])
     assert loop.node.phase == "safe" and [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
     assert not loop.node.safe_confirmed  # the valve still says ACTIVE
     loop.node.reset_faults(loop.k * PERIOD)  # no way back from a stop
     # sampled at the SYNC the safe RPDO went out with: it may predate it, so it does not confirm
-    out = loop.step(heartbeats() + [valve_status(DISABLED)] + sensors())
+    out = loop.step()
     assert not loop.node.safe_confirmed
-    out = loop.step(heartbeats() + [valve_status(DISABLED)] + sensors())
-    assert loop.node.safe_confirmed and loop.node.phase == "safe"
+    out = loop.step()
+    assert loop.node.safe_confirmed and loop.node.phase == "safe" and loop.node.confirmed_state == "DISABLED"
     assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)] and loop.node.faults == []

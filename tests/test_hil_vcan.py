@@ -83,8 +83,9 @@ def test_killing_the_rig_drives_the_controller_to_safe_state_within_the_configur
     assert r["all_rpdo_after_safe_are_safe"]
     assert r["final_phase"] == "safe" and r["final_faults"] != 0
     assert "fault latched: stale_" in r["controller_output"]
-    # with the rig gone nothing reports the valve safe at exit: ehservo-rt says so, exit 4
+    # with the rig gone nothing reports the valve safe: the node escalates, ehservo-rt says so, exit 4
     assert r["controller_exit"] == 4 and "did not report its safe state" in r["controller_output"]
+    assert "fault latched: safe_state_not_confirmed" in r["controller_output"]
 
 
 def test_a_killed_controller_leaves_the_valve_failing_safe_on_its_own_heartbeat_consumer(rehearsal):
@@ -113,3 +114,39 @@ def test_a_stopped_controller_exits_once_the_valve_reports_disabled(rehearsal, s
     assert r["controller_exit"] == 0
     assert r["last_rpdo_control_word"] == 0x0001 and r["last_rpdo_setpoint"] == 0
     assert r["last_valve_status"] == 0x9  # DISABLED, as the rig's valve reports it
+
+
+def test_a_restarted_controller_takes_the_valve_out_of_active_with_its_first_sync(rehearsal):
+    # The issue as measured here: killed and started again 57 ms (and 100 ms) later, the new instance sent no
+    # RPDO for 39 SYNCs while the valve reported ACTIVE at the dead one's last setpoint; its first RPDO was ACTIVE.
+    r = rehearsal["restart_controller"]
+    assert r["rig_ready"] and r["controller_reached_running"], r["rig_output"]
+    assert r["valve_active_when_killed"]  # the dead instance left the valve ACTIVE
+    consumer = rehearsal["rig"].can_map()["valve"]["consumer_heartbeat_time_s"]
+    assert r["silence_before_restart_s"] < consumer and not r["valve_consumer_tripped"]  # inside the consumer time
+    assert r["first_rpdo"] == [0x0001, 0] and r["first_rpdo_before_first_sync"]  # DISABLED with its first SYNC
+    assert r["rpdo_every_period"]
+    # from the TPDO answering B's second SYNC on, until B's first ACTIVE RPDO: never ACTIVE, the spool at 0
+    assert r["valve_tpdos_until_active"] > 10
+    assert set(r["valve_states_until_active"]) <= {0x8, 0x9, 0xB}  # INIT, DISABLED, HOLD
+    assert r["valve_spool_until_active"] == [0]
+    assert r["disabled_then_hold_before_active"] and set(r["words_before_active"]) <= {0x0001, 0x0003, 0x0009}
+    resets = sorted(node for _, command, node in r["nmt_commands"] if command == 0x82)
+    can_map = rehearsal["rig"].can_map()
+    assert resets == sorted(can_map[d]["node_id"] for d in ("valve", "position_sensor", "pressure_p1", "pressure_p2"))
+    assert r["resets_after_a_sync"]
+    starts = [i for i, command, _ in r["nmt_commands"] if command == 0x01]
+    assert starts and min(starts) > max(i for i, command, _ in r["nmt_commands"] if command == 0x82)
+    assert r["restarted_reached_running"] and r["restarted_exit"] == 0, r["restarted_output"]
+    assert "the valve reports its safe state (DISABLED)" in r["restarted_output"]
+
+
+def test_an_unconfirmed_valve_outranks_a_telemetry_error_in_the_exit_status(rehearsal):
+    # The issue as measured: exit 4 (the valve not confirmed safe) was masked by exit 1 when the telemetry
+    # file failed at the end.
+    r = rehearsal["unconfirmed_with_a_failing_log"]
+    assert r["rig_ready"] and r["controller_reached_running"], r["controller_output"]
+    out = r["controller_output"]
+    assert "cannot write telemetry" in out and "rename failed" in out
+    assert "did not report its safe state" in out and "Escalated" in out
+    assert r["controller_exit"] == 4

@@ -82,14 +82,18 @@ def test_node_configures_the_devices_then_enables_the_valve_and_runs(loop):
     first, _ = running(loop)
     phase = loop["phase"]
     e = int(np.argmax(phase == "enabling"))
-    # ticks 0 … e − 1: the factory-fresh devices configured by SDO, each NMT-started when done; tick e: the
-    # last one's OPERATIONAL heartbeat is on its way; ticks e+1 … e+3 walk the valve DISABLED → HOLD → ACTIVE
-    assert np.all(phase[:e] == "configuring") and np.all(phase[e:first] == "enabling")
+    # ticks 0, 1: the valve DISABLED, and silent (not OPERATIONAL: it consumes no setpoint); from tick 2 the
+    # factory-fresh devices (fresh from their boot-up: nothing to reset) configured by SDO, each NMT-started
+    # when done; tick e: the last one's; ticks e+1 … e+3 walk the valve DISABLED → HOLD, each step answered by
+    # a status after the SYNC it went with; ACTIVE from the first running tick on
+    assert np.all(phase[:2] == "startup") and np.all(phase[2:e] == "configuring")
+    assert np.all(phase[e:first] == "enabling")
     assert loop["counters"]["sdo_transfers"] > 4 * 8 and loop["counters"]["nmt_starts"] == 4
+    assert loop["counters"]["nmt_resets"] == 0
     assert first == e + 4
-    assert np.all(loop["control_word"][:e + 1] == -1)  # no valve RPDO before the valve is configured
-    assert list(loop["control_word"][e + 1:e + 5]) == [0x0001, 0x0003, 0x0007, 0x0007]
-    assert list(loop["valve"][e + 1:e + 5]) == ["INIT", "DISABLED", "HOLD", "ACTIVE"]
+    cw = loop["control_word"]
+    assert np.all(cw[:e + 2] == 0x0001) and np.all(cw[e + 2:first] == 0x0003) and np.all(cw[first:] == 0x0007)
+    assert list(loop["valve"][e + 1:e + 5]) == ["INIT", "DISABLED", "HOLD", "HOLD"]
     # from the valve's configuration on, the node decodes at tick k+1 the state its DSM reached at SYNC k
     assert list(loop["valve"][e + 1:]) == loop["rig"].valve_states[e:-1]
     assert loop["faults"] == [] and loop["counters"]["emcy_sent"] == 0

@@ -103,7 +103,16 @@ def test_check_config_lists_every_problem(tmp_path):
     ("edit", "message"),
     [
         (('scenario = "ABSOLUTE"', 'scenario = ""'), "scenario: must name the scenario file"),
-        (("schema_version = 2", "schema_version = 1"), "schema_version: 1 is not supported; this build reads 2"),
+        (("schema_version = 3", "schema_version = 2"), "schema_version: 2 is not supported; this build reads 3"),
+        (("safe_state_periods = 10", "safe_state_periods = 1"), "supervision.safe_state_periods: 1 must be >= 2"),
+        (('communication_error_behaviour = "no-change"', 'communication_error_behaviour = "reset"'),
+         'valve.communication_error_behaviour: "reset" is not one of "pre-operational", "no-change", "stopped"'),
+        (("object_index = 0x2100", "object_index = 0x1029"),
+         "valve.consumer_timeout_reaction.object_index: 4137 must be 0 (the valve has none) or a "
+         "manufacturer-specific object in [0x2000, 0x5FFF]"),
+        (("value = 1                     # 1: FAULT_HOLD", "value = 256                   # 1: FAULT_HOLD"),
+         "valve.consumer_timeout_reaction.value: 256 does not fit its 1 byte"),
+        (("boot_time_s = 1.0", "shutdown_timeout_s = 0.2\nboot_time_s = 1.0"), "bus.shutdown_timeout_s: unknown key"),
         (('can_interface = "can0"', ""), "can_interface: missing key"),
         (("boot_time_s = 1.0", ""), "bus.boot_time_s: missing key"),
         (("device_type = 0x00000198", "device_type = 0x00000194"),
@@ -141,6 +150,37 @@ def test_duration_inf_runs_until_a_signal_and_logs_every_period_through_the_ring
     assert len(rows) == written == periods and dropped == 0
     assert [float(r["t_s"]) for r in rows[:3]] == [0.0, 0.001, 0.002]
     assert not log.with_name(log.name + ".partial").exists()
+
+
+def _blocked_signals(pid: int, tid: int) -> set[int]:
+    """The signals thread `tid` of process `pid` blocks (its SigBlk in /proc)."""
+    status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+    mask = int(re.search(r"^SigBlk:\s*([0-9a-f]+)$", status, re.MULTILINE)[1], 16)
+    return {signo for signo in range(1, 65) if mask >> (signo - 1) & 1}
+
+
+def test_only_the_loops_thread_takes_the_stop_signals(tmp_path):
+    # The issue as measured: the telemetry thread started before the handlers were installed and blocked no
+    # signal, so a stop signal could land on it.
+    stops = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT}
+    log = tmp_path / "telemetry.csv"
+    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf", "--log", log],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().startswith("ehservo-rt: rig, controller C1")  # the loop is about to start
+        while not (tmp_path / "telemetry.csv.partial").exists() or (tmp_path / "telemetry.csv.partial").stat().st_size < 2000:
+            assert proc.poll() is None, proc.stderr.read()
+        threads = sorted(int(t) for t in os.listdir(f"/proc/{proc.pid}/task"))
+        blocked = {tid: _blocked_signals(proc.pid, tid) for tid in threads}
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert len(threads) == 2  # the loop (the main thread) and the telemetry writer
+    assert not stops & blocked[proc.pid]
+    [writer] = [tid for tid in threads if tid != proc.pid]
+    assert stops <= blocked[writer]
 
 
 def test_bad_config_lists_every_problem(tmp_path):

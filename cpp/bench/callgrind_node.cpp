@@ -2,9 +2,10 @@
 //
 //   callgrind_node N
 //
-// Loads rig.toml, configures the node's devices (testing::CanopenDevices
-// answering its SDO and NMT), enables it with the frames a compliant rig
-// sends, then runs N running ticks, each with the TPDOs of the previous SYNC
+// Loads rig.toml, starts the node with its devices (testing::CanopenDevices
+// answering its SDO and NMT, and each SYNC with their TPDOs, the valve's
+// status following its RPDO) until it runs, then runs N running ticks, each
+// with the TPDOs of the previous SYNC
 // (valve ACTIVE at the last setpoint, the piston 10 µm from the reference,
 // two pressures) and, every 50th, the devices' heartbeats: receive() of
 // each, then tick(). Setup does not depend on N, so
@@ -53,28 +54,19 @@ int main(int argc, char** argv) {
   canopen::put_real32(p1, 0, 2.78e6f);
   canopen::put_real32(p2, 0, 5.22e6f);
   testing::CanopenDevices peers(m);
+  peers.process_data = true;
   NodeFrames out;
   long k = 0;
   node.start(0.0);
   node.tick(0.0, out);
-  // Configured and started: the devices answer each tick's SDO and NMT frames.
-  while (node.phase() == NodePhase::kConfiguring && ++k < 1000) {
+  // Reset, configured, started and walked up: the devices answer each tick's frames.
+  while (node.phase() != NodePhase::kRunning && node.phase() != NodePhase::kSafe && ++k < 1000) {
     const double t = static_cast<double>(k) * h;
     for (const CanFrame& f : peers.answer(out)) node.receive(f, t);
     out.clear();
     node.tick(t, out);
   }
-  // Enabled: the valve walked up as the node commands, each tick with every TPDO.
-  const cia408::ValveState walk[] = {cia408::ValveState::kInit, cia408::ValveState::kDisabled,
-                                     cia408::ValveState::kHold, cia408::ValveState::kActive};
-  for (const cia408::ValveState s : walk) {
-    const double t = static_cast<double>(++k) * h;
-    for (const CanFrame& f : peers.answer(out)) node.receive(f, t);
-    canopen::put_u16(valve, 0, cia408::status_word(s));
-    for (const CanFrame* f : {&valve, &position, &p1, &p2}) node.receive(*f, t);
-    out.clear();
-    node.tick(t, out);
-  }
+  canopen::put_u16(valve, 0, cia408::status_word(cia408::ValveState::kActive));
   for (long i = 0; i < n; ++i) {
     const double t = static_cast<double>(++k) * h;
     if (k % 50 == 0)

@@ -66,6 +66,7 @@ ehservo_add_test(ehservo_unit_tests
     test_trajectory_approach.cpp
     test_spsc_ring.cpp
     test_sdo_client.cpp
+    test_can_node_parts.cpp
   LIBS ehservo::ehservo Threads::Threads)
 
 ehservo_add_test(ehservo_config_tests

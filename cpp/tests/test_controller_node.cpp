@@ -30,20 +30,24 @@ RigConfig load_rig() {
   return std::move(*r.config);
 }
 
-// The four devices of the rig as CANopen peers (CanopenDevices: SDO and NMT),
-// with the valve's CiA 408 state, its status and the sensors' TPDOs at each
-// SYNC from the plant's values held here.
+// The four devices of the rig as CANopen peers (CanopenDevices: SDO, NMT and
+// the boot-up message), with the valve's CiA 408 state (following the control
+// word of an RPDO it consumes, OPERATIONAL, unless it ignores them), its
+// status and the sensors' TPDOs at each SYNC from the plant's values held here.
 struct Peers {
   const CanMap& map;
   double x = 0, v = 0, p1 = 2.4e6, p2 = 4.5e6;
   testing::CanopenDevices sdo;
   cia408::ValveState valve = cia408::ValveState::kInit;
+  bool valve_ignores_rpdo = false;
   bool abort_1017 = false;  // the position sensor refuses 0x1017
   int tick = 0;             // answers given so far
   int late = -1;            // this device is switched off until tick `switched_on` (then it boots)
   int switched_on = 0;
   int rebooting = -1;       // this device reboots every `reboot_every` ticks
   int reboot_every = 0;
+  int reboot_device = -1;   // this device reboots (power cycle) once, at tick `reboot_at`
+  int reboot_at = -1;
 
   explicit Peers(const CanMap& m) : map(m), sdo(m) {}
 
@@ -64,14 +68,22 @@ struct Peers {
     bool boots[kNodeDeviceCount] = {};
     if (late >= 0 && tick == switched_on) boots[late] = true;
     if (rebooting >= 0 && reboot_every > 0 && tick % reboot_every == 0) boots[rebooting] = true;
-    for (int d = 0; d < kNodeDeviceCount; ++d)
-      if (boots[d]) sdo.devices[d].state = canopen::NmtState::kPreOperational;
+    if (reboot_device >= 0 && tick == reboot_at) boots[reboot_device] = true;
+    for (int d = 0; d < kNodeDeviceCount; ++d) {
+      if (!boots[d]) continue;
+      testing::CanopenDevices::Device& dev = sdo.devices[d];
+      dev.od = testing::CanopenDevices(map).devices[d].od;  // a power cycle: its identity alone
+      dev.state = canopen::NmtState::kPreOperational;
+      dev.boot_up_due = true;
+      if (d == kDeviceValve) valve = cia408::ValveState::kInit;
+    }
     ++tick;
     for (const CanFrame& f : out) {
       const int to = device_of(f);
       if (to >= 0 && off(to)) continue;  // nobody there to answer
       if (f.id == canopen::kSyncCobId) sync = true;
-      if (f.id == static_cast<std::uint32_t>(map.valve.rpdo_cob_id)) {
+      if (f.id == static_cast<std::uint32_t>(map.valve.rpdo_cob_id) && sdo.devices[kDeviceValve].operational() &&
+          !valve_ignores_rpdo) {
         const std::uint16_t cw = canopen::get_u16(f, 0) & 0x7;
         valve = cw == 0x7 ? cia408::ValveState::kActive
                 : cw == 0x3 ? cia408::ValveState::kHold
@@ -85,11 +97,8 @@ struct Peers {
       }
       sdo.take(f, in);
     }
-    for (int d = 0; d < kNodeDeviceCount; ++d) {
-      if (off(d)) continue;
-      const auto& dev = sdo.devices[d];
-      in.push_back(canopen::heartbeat(dev.id, boots[d] ? canopen::NmtState::kBootUp : dev.state));
-    }
+    for (int d = 0; d < kNodeDeviceCount; ++d)
+      if (!off(d)) in.push_back(sdo.devices[d].heartbeat());
     if (sync) {
       if (sdo.devices[kDeviceValve].operational()) in.push_back(status());
       if (sdo.devices[kDevicePosition].operational()) in.push_back(position());
@@ -206,6 +215,9 @@ TEST_CASE("ControllerNode: configures every device by SDO from the rig file, rea
   CHECK(peers.sdo.value(kDeviceValve, 0x1800, 2) == 1);
   CHECK(peers.sdo.value(kDeviceValve, 0x6042, 0) == 1);
   CHECK(peers.sdo.value(kDeviceValve, 0x6043, 0) == 2);
+  CHECK(peers.sdo.value(kDeviceValve, 0x1029, 1) == 1);  // no change: it stays OPERATIONAL when the node falls silent
+  CHECK(peers.sdo.value(kDeviceValve, 0x2100, 0) == 1);  // its own reaction: FAULT_HOLD, the spool centred
+  CHECK(peers.sdo.value(kDevicePosition, 0x1029, 1) == 0);  // pre-operational
   CHECK(peers.sdo.value(kDevicePosition, 0x1A00, 1) == 0x20000020);
   CHECK(peers.sdo.value(kDevicePosition, 0x1A00, 2) == 0x20010020);
   CHECK(peers.sdo.value(kDeviceP1, 0x1A00, 1) == 0x61300120);
@@ -217,6 +229,8 @@ TEST_CASE("ControllerNode: configures every device by SDO from the rig file, rea
   }
   CHECK(transfers == static_cast<std::uint64_t>(writes));  // every write read back
   CHECK(node.counters().nmt_starts == 4);
+  CHECK(node.counters().nmt_resets == 0);  // each fresh from its boot-up: nothing to reset
+  CHECK(configuration_plan(rig.can, kDeviceValve).count == DeviceConfigurationPlan::kMaxSteps);  // the longest
 }
 
 TEST_CASE("ControllerNode: an identity that does not match refuses to enable, naming device, object and value") {
@@ -327,7 +341,7 @@ TEST_CASE("ControllerNode: a command that is not finite latches in its tick, whi
 
 // -- the boot time (CiA 302-2): devices that boot late, never, or over and over ------------------------
 
-TEST_CASE("ControllerNode: a device that boots 0.5 s late (five SDO timeouts) is configured then, and the loop runs") {
+TEST_CASE("ControllerNode: a device that boots 0.5 s late is configured after its boot-up, and the loop runs") {
   const RigConfig rig = load_rig();
   Peers peers(rig.can);
   peers.late = kDeviceP2;
@@ -338,7 +352,7 @@ TEST_CASE("ControllerNode: a device that boots 0.5 s late (five SDO timeouts) is
   CHECK(node.phase() == NodePhase::kRunning);
   CHECK(node.faults() == 0);
   CHECK(k > 500);
-  CHECK(node.counters().sdo_retries == 4);  // its device type asked for at 0, 101, 202, 303, 404 ticks
+  CHECK(node.counters().nmt_resets == 1);  // not heard from when the valve was confirmed: reset (it was off)
   CHECK(node.counters().nmt_starts == 4);
 }
 
@@ -366,7 +380,9 @@ TEST_CASE("ControllerNode: a device rebooting over and over fails at the boot ti
   ControllerNode<Pid> node = pid_node(rig);
   NodeFrames out;
   const int k = step_until_running(node, peers, out, 3000);
-  CHECK(k - 1 == boot_ticks(rig) + 1);
+  // Its first boot-up, the answer to tick 0, is received at tick 1: its boot time runs from there, and
+  // none of the reboots during its configuration starts it again.
+  CHECK(k - 1 == 1 + boot_ticks(rig) + 1);
   CHECK(node.faults() == fault_bit(kFaultConfiguration + kDeviceValve));
   CHECK(node.configuration_failure(kDeviceValve).kind == ConfigFailure::kBootTime);
 }
@@ -408,7 +424,7 @@ TEST_CASE("ControllerNode: only a status answering a SYNC after the first safe R
   CHECK(node.confirmed_state() == cia408::ValveState::kDisabled);
 }
 
-TEST_CASE("ControllerNode: a stop with the valve never started reads its status word by SDO to confirm") {
+TEST_CASE("ControllerNode: a valve never started (its configuration refused) confirms by its status word read by SDO") {
   const RigConfig rig = load_rig();
   const CanMap& map = rig.can;
   Peers peers(map);
@@ -416,10 +432,9 @@ TEST_CASE("ControllerNode: a stop with the valve never started reads its status 
   peers.sdo.devices[kDeviceValve].od[{0x6041, 0}] = {cia408::status_word(cia408::ValveState::kInit), 2};
   ControllerNode<Pid> node = pid_node(rig);
   NodeFrames out;
-  int k = step_until_running(node, peers, out);
+  int k = step_until_running(node, peers, out);  // k − 1: the refusing tick, the first safe RPDO
   REQUIRE(node.phase() == NodePhase::kSafe);
-  std::vector<CanFrame> in = peers.answer(out);
-  node.stop();
+  std::vector<CanFrame> in;  // what the devices answered to it (no SDO: nothing but the safe state went out)
   const double h = map.bus.sync_period_s;
   const std::uint32_t valve_sdo = canopen::sdo_request_cob_id(peers.sdo.devices[kDeviceValve].id);
   for (int i = 0; i < 4 && !node.safe_confirmed(); ++i, ++k) {
@@ -427,13 +442,17 @@ TEST_CASE("ControllerNode: a stop with the valve never started reads its status 
     out.clear();
     node.tick(k * h, out);
     const CanFrame* q = find(out, valve_sdo);
-    CHECK((q != nullptr) == (i == 1));  // asked for once, after the first stopping tick's SYNC
+    CHECK((q != nullptr) == (i == 0));  // asked for once, in the tick after the first safe RPDO's SYNC
     if (q) CHECK(canopen::get_u16(*q, 1) == 0x6041);
     in = peers.answer(out);
   }
   for (const CanFrame& f : in) node.receive(f, k * h);
+  out.clear();
+  node.tick(k * h, out);  // the answer is judged in the tick after it
   CHECK(node.safe_confirmed());
   CHECK(node.confirmed_state() == cia408::ValveState::kInit);
+  node.stop();  // at exit: confirmed already, and watched still
+  CHECK(node.safe_confirmed());
 }
 
 TEST_CASE("ControllerNode: a reset while a fault's EMCY is still to be sent waits for it, and clears the failures") {
@@ -480,4 +499,320 @@ TEST_CASE("ControllerNode: a reset forgets the configuration failure it clears")
   node.reset_faults(k * rig.can.bus.sync_period_s);
   CHECK(node.faults() == 0);
   CHECK(node.configuration_failure(kDeviceValve).kind == ConfigFailure::kNone);
+}
+
+// -- restart, reboots, the safe state supervised ---------------------------------------------------------
+
+namespace {
+
+// One node against the peers, tick by tick, from tick `k` of the bus's clock on.
+template <class Node>
+struct Drive {
+  Node& node;
+  Peers& peers;
+  int k;
+  std::vector<CanFrame> in;
+  NodeFrames out;
+  std::vector<std::pair<int, std::uint16_t>> words;  // (tick, control word) of every valve RPDO sent
+
+  Drive(Node& n, Peers& p, int first_tick) : node(n), peers(p), k(first_tick) {}
+
+  double t() const { return k * peers.map.bus.sync_period_s; }
+  const NodeFrames& tick() {
+    for (const CanFrame& f : in) node.receive(f, t());
+    out.clear();
+    node.tick(t(), out);
+    if (const CanFrame* f = find(out, static_cast<std::uint32_t>(peers.map.valve.rpdo_cob_id)))
+      words.push_back({k, canopen::get_u16(*f, 0)});
+    in = peers.answer(out);
+    ++k;
+    return out;
+  }
+  template <class Pred>
+  int until(Pred done, int max_ticks = 2000) {
+    for (int i = 0; i < max_ticks && !done(); ++i) tick();
+    return k;
+  }
+};
+
+int index_of(const NodeFrames& out, std::uint32_t id) {
+  for (std::size_t i = 0; i < out.size(); ++i)
+    if (out[i].id == id) return static_cast<int>(i);
+  return -1;
+}
+
+// Every control word an enable sent before its first ACTIVE: DISABLED, then HOLD, in that order, first.
+bool walked_disabled_then_hold(const std::vector<std::pair<int, std::uint16_t>>& words) {
+  bool disabled = false, hold = false;
+  for (const auto& [k, w] : words) {
+    if ((w & 0x7) == cia408::kCommandActive) return disabled && hold;
+    if ((w & 0x7) == cia408::kCommandDisabled) disabled = true;
+    if (w == cia408::kCommandHold && disabled) hold = true;
+  }
+  return false;
+}
+
+}  // namespace
+
+TEST_CASE("ControllerNode: restarted while the dead master left the valve ACTIVE, the first tick commands it DISABLED") {
+  // The issue as measured: node B's boot-up and heartbeats fed the valve's consumer, B sent no RPDO while it
+  // configured (39 SYNCs: the valve ACTIVE at A's last setpoint, the piston moving), and its first RPDO was ACTIVE.
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  Peers peers(map);
+  peers.x = 0.002;  // off the reference: A's PID commands a valve opening
+  ControllerNode<Pid> a = pid_node(rig);
+  Drive<ControllerNode<Pid>> da(a, peers, 0);
+  a.start(0.0);
+  da.until([&] { return a.phase() == NodePhase::kRunning; });
+  for (int i = 0; i < 50; ++i) da.tick();
+  REQUIRE(a.phase() == NodePhase::kRunning);
+  REQUIRE(peers.valve == cia408::ValveState::kActive);
+  // A is killed (no stop); B starts 57 ms later on the same devices, all OPERATIONAL as A configured them.
+  ControllerNode<Pid> b = pid_node(rig);
+  Drive<ControllerNode<Pid>> db(b, peers, da.k + 57);
+  const int first = db.k;
+  b.start(db.t());
+  const NodeFrames& out = db.tick();
+  const int rpdo = index_of(out, static_cast<std::uint32_t>(map.valve.rpdo_cob_id));
+  REQUIRE(rpdo >= 0);
+  CHECK(canopen::get_u16(out[rpdo], 0) == cia408::kCommandDisabled);
+  CHECK(canopen::get_i16(out[rpdo], 2) == 0);
+  CHECK(rpdo < index_of(out, canopen::kSyncCobId));  // actuated at B's first SYNC
+  CHECK(peers.valve == cia408::ValveState::kDisabled);  // out of ACTIVE in B's first period
+  db.tick();
+  const NodeFrames& reset_tick = db.tick();  // the valve confirmed DISABLED (a TPDO answering SYNC 2): reset all
+  const int sync = index_of(reset_tick, canopen::kSyncCobId);
+  int resets = 0;
+  for (int i = 0; i < static_cast<int>(reset_tick.size()); ++i)
+    if (reset_tick[i].id == canopen::kNmtCobId && reset_tick[i].data[0] == 0x82) {
+      CHECK(i > sync);  // after SYNC: the safe RPDO is actuated before any device resets
+      ++resets;
+    }
+  CHECK(resets == kNodeDeviceCount);
+  CHECK(b.phase() == NodePhase::kConfiguring);
+  // Then configured again from their boot-ups, and walked up: a valve RPDO every tick, nothing above DISABLED
+  // until the devices are configured, ACTIVE only after DISABLED and HOLD were answered.
+  db.until([&] { return b.phase() == NodePhase::kRunning || b.phase() == NodePhase::kSafe; });
+  REQUIRE(b.phase() == NodePhase::kRunning);
+  CHECK(b.faults() == 0);
+  CHECK(static_cast<int>(db.words.size()) == db.k - first);
+  CHECK(walked_disabled_then_hold(db.words));
+  CHECK(b.counters().nmt_resets == kNodeDeviceCount);
+  CHECK(b.counters().nmt_starts == kNodeDeviceCount);
+  for (const auto& [k, w] : db.words) {
+    if (w == cia408::kCommandActive) break;
+    CHECK(w != cia408::kCommandActive);
+  }
+}
+
+TEST_CASE("ControllerNode: a device rebooting while enabling is configured again, and the node runs on fresh data") {
+  // The issue as measured: reconfigure() kept the fresh flags and the held samples, and running began with u
+  // from a position 100 ms old.
+  const RigConfig rig = load_rig();
+  for (int d = 0; d < kNodeDeviceCount; ++d) {
+    CAPTURE(d);
+    Peers peers(rig.can);
+    peers.x = 0.001;
+    ControllerNode<Pid> node = pid_node(rig);
+    Drive<ControllerNode<Pid>> drive(node, peers, 0);
+    node.start(0.0);
+    drive.until([&] { return node.phase() == NodePhase::kEnabling; });
+    REQUIRE(node.phase() == NodePhase::kEnabling);
+    peers.reboot_device = d;
+    peers.reboot_at = peers.tick;
+    drive.tick();  // the device boots (its boot-up reaches the node at the next tick)
+    peers.x = 0.004;  // the piston moves on meanwhile
+    drive.tick();
+    CHECK(node.phase() == NodePhase::kConfiguring);
+    const std::size_t from = drive.words.size();
+    drive.until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; });
+    REQUIRE(node.phase() == NodePhase::kRunning);
+    CHECK(node.faults() == 0);
+    for (std::size_t i = from; i + 1 < drive.words.size(); ++i)  // reconfiguring, then enabling: at most HOLD
+      CHECK((drive.words[i].second & 0x7) != cia408::kCommandActive);
+    CHECK(node.sample().measurement.position_m == doctest::Approx(0.004).epsilon(1e-6));  // not the old 1 mm
+    CHECK(node.counters().nmt_starts == kNodeDeviceCount + 1);
+  }
+}
+
+TEST_CASE("ControllerNode: a device rebooting while running latches not_operational, and the valve confirms safe") {
+  const RigConfig rig = load_rig();
+  for (int d = 0; d < kNodeDeviceCount; ++d) {
+    CAPTURE(d);
+    Peers peers(rig.can);
+    ControllerNode<Pid> node = pid_node(rig);
+    Drive<ControllerNode<Pid>> drive(node, peers, 0);
+    node.start(0.0);
+    drive.until([&] { return node.phase() == NodePhase::kRunning; });
+    for (int i = 0; i < 20; ++i) drive.tick();
+    peers.reboot_device = d;
+    peers.reboot_at = peers.tick;
+    drive.tick();  // its boot-up is the answer to this tick
+    const NodeFrames& out = drive.tick();
+    CHECK(node.faults() == fault_bit(kFaultNotOperational + d));
+    const CanFrame* rpdo = find(out, static_cast<std::uint32_t>(rig.can.valve.rpdo_cob_id));
+    REQUIRE(rpdo != nullptr);
+    CHECK(canopen::get_u16(*rpdo, 0) == cia408::kCommandDisabled);
+    // the valve answers DISABLED by TPDO; or, rebooted, PRE-OPERATIONAL with no TPDO, INIT by SDO
+    peers.sdo.devices[kDeviceValve].od[{0x6041, 0}] = {cia408::status_word(peers.valve), 2};
+    drive.until([&] { return node.safe_confirmed() || node.escalated(); }, 20);
+    CHECK(node.safe_confirmed());
+    CHECK(node.confirmed_state() == (d == kDeviceValve ? cia408::ValveState::kInit : cia408::ValveState::kDisabled));
+  }
+}
+
+TEST_CASE("ControllerNode: a valve ignoring the safe RPDO is escalated at the exact tick: NMT Stop, then silence") {
+  // The issue as measured: after a latch, a valve still ACTIVE at 50 % for 2 s latched nothing more, and the
+  // node's 40 heartbeats kept the valve's own watchdog from tripping.
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  const int n = map.supervision.safe_state_periods;
+  Peers peers(map);
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return node.phase() == NodePhase::kRunning; });
+  for (int i = 0; i < 20; ++i) drive.tick();
+  peers.valve_ignores_rpdo = true;
+  peers.p1 = std::nan("");  // a fault: implausible_p1, seen in the next tick
+  drive.tick();
+  const int s = drive.k;  // the tick of the first safe RPDO (with SYNC s)
+  drive.tick();
+  REQUIRE(node.phase() == NodePhase::kSafe);
+  REQUIRE(drive.words.back() == std::pair<int, std::uint16_t>{s, cia408::kCommandDisabled});
+  peers.p1 = 2.4e6;
+  const auto own = static_cast<std::uint8_t>(map.bus.controller_node_id);
+  while (drive.k < s + n) {
+    const NodeFrames& out = drive.tick();
+    CHECK_FALSE(node.escalated());
+    CHECK(find(out, canopen::kSyncCobId) != nullptr);
+  }
+  const NodeFrames& out = drive.tick();  // tick s + n: still ACTIVE, not confirmed
+  CHECK(node.escalated());
+  CHECK(node.phase() == NodePhase::kEscalated);
+  CHECK((node.faults() & fault_bit(kFaultSafeStateNotConfirmed)) != 0);
+  REQUIRE(out.size() == 2);
+  CHECK(out[0].id == canopen::kNmtCobId);
+  CHECK(out[0].data[0] == static_cast<std::uint8_t>(canopen::NmtCommand::kStop));
+  CHECK(out[0].data[1] == map.valve.device.node_id);
+  CHECK(out[1].id == canopen::emcy_cob_id(own));
+  CHECK(canopen::get_u16(out[1], 0) == 0xFF07);
+  CHECK(canopen::get_u32(out[1], 4) == static_cast<std::uint32_t>(n));  // the periods it waited
+  CHECK(node.counters().nmt_stops == 1);
+  for (int i = 0; i < 200; ++i) CHECK(drive.tick().size() == 0);  // no SYNC, no heartbeat: the consumers trip
+  node.reset_faults(drive.t());  // no way back
+  CHECK(node.escalated());
+  node.stop();
+  CHECK_FALSE(node.safe_confirmed());
+}
+
+TEST_CASE("ControllerNode: a valve that leaves its confirmed safe state by itself is escalated in the next tick") {
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  Peers peers(map);
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return node.phase() == NodePhase::kRunning; });
+  node.stop();
+  drive.until([&] { return node.safe_confirmed() || node.escalated(); }, 20);
+  REQUIRE(node.safe_confirmed());
+  for (int i = 0; i < 5; ++i) drive.tick();
+  CHECK(node.safe_confirmed());
+  peers.valve_ignores_rpdo = true;
+  peers.valve = cia408::ValveState::kActive;  // powered again, as no command of the node's says
+  drive.tick();  // its TPDO says ACTIVE, received before the next tick
+  CHECK_FALSE(node.escalated());
+  drive.tick();
+  CHECK(node.escalated());
+}
+
+TEST_CASE("ControllerNode: restarted with a valve that ignores the RPDO, the start-up escalates instead of configuring") {
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  Peers peers(map);
+  ControllerNode<Pid> a = pid_node(rig);
+  Drive<ControllerNode<Pid>> da(a, peers, 0);
+  a.start(0.0);
+  da.until([&] { return a.phase() == NodePhase::kRunning; });
+  for (int i = 0; i < 10; ++i) da.tick();
+  peers.valve_ignores_rpdo = true;
+  ControllerNode<Pid> b = pid_node(rig);
+  Drive<ControllerNode<Pid>> db(b, peers, da.k + 20);
+  const int first = db.k;
+  b.start(db.t());
+  db.until([&] { return b.escalated() || b.phase() != NodePhase::kStartup; }, 100);
+  CHECK(b.escalated());
+  CHECK(db.k == first + map.supervision.safe_state_periods + 1);  // escalated in tick first + safe_state_periods
+  CHECK(b.counters().nmt_resets == 0);  // nobody was reset while the valve may still move
+  CHECK(b.counters().sdo_transfers == 0);
+}
+
+TEST_CASE("ControllerNode: each device's boot time runs from its own boot-up: a reboot while enabling 1.2 s in runs") {
+  // The issue as measured: a reboot during enabling 1.2 s after the start was refused at once (the boot time
+  // counted from the start).
+  const RigConfig rig = load_rig();
+  const double h = rig.can.bus.sync_period_s;
+  Peers peers(rig.can);
+  peers.valve_ignores_rpdo = true;  // the valve stuck in INIT (its supply off, say) keeps the node enabling
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return drive.t() >= 1.2; });
+  REQUIRE(node.phase() == NodePhase::kEnabling);
+  peers.reboot_device = kDevicePosition;
+  peers.reboot_at = peers.tick;
+  drive.tick();
+  drive.until([&] { return drive.t() >= 1.3; });
+  CHECK(node.faults() == 0);
+  CHECK(node.device_startup(kDevicePosition).configured());
+  peers.valve_ignores_rpdo = false;
+  drive.until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; });
+  CHECK(node.phase() == NodePhase::kRunning);
+  CHECK(drive.t() < 1.4);
+  CHECK(drive.t() > 1.3 - h);
+}
+
+TEST_CASE("ControllerNode: after a reset it waits for every device's data from after the reset before it runs") {
+  // The Python test that claimed this never left configuring; deleting the reset of the fresh flags passed it.
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.x = 0.001;
+  ControllerNode<NanOnUpdate> node(rig.can, rig.scenario.trajectory, NanOnUpdate{30, 0, {}});
+  Drive<ControllerNode<NanOnUpdate>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return node.phase() == NodePhase::kSafe; });
+  REQUIRE(node.faults() == fault_bit(kFaultCommandNotFinite));
+  drive.until([&] { return node.safe_confirmed(); }, 20);
+  node.reset_faults(drive.t());
+  peers.late = kDevicePosition;  // the position sensor goes quiet: switched off from now until tick `switched_on`
+  peers.switched_on = peers.tick + 300;
+  peers.x = 0.003;
+  drive.until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; }, 290);
+  CHECK(node.phase() != NodePhase::kRunning);  // the 1 mm it reported before the reset does not count
+  drive.until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; });
+  REQUIRE(node.phase() == NodePhase::kRunning);
+  CHECK(node.sample().measurement.position_m == doctest::Approx(0.003).epsilon(1e-6));
+}
+
+TEST_CASE("ControllerNode: an EMCY of any length on a device's EMCY COB-ID latches") {
+  // The issue as measured: DLC 0-1 were dropped as malformed.
+  const RigConfig rig = load_rig();
+  for (int dlc = 0; dlc <= 8; ++dlc) {
+    CAPTURE(dlc);
+    Peers peers(rig.can);
+    ControllerNode<Pid> node = pid_node(rig);
+    Drive<ControllerNode<Pid>> drive(node, peers, 0);
+    node.start(0.0);
+    drive.until([&] { return node.phase() == NodePhase::kRunning; });
+    CanFrame emcy;
+    emcy.id = canopen::emcy_cob_id(static_cast<std::uint8_t>(rig.can.pressure_p2.device.node_id));
+    emcy.dlc = static_cast<std::uint8_t>(dlc);
+    emcy.data[0] = 0x10;  // error code 0x5010 where it fits
+    emcy.data[1] = 0x50;
+    node.receive(emcy, drive.t());
+    CHECK(node.faults() == fault_bit(kFaultDeviceEmcy + kDeviceP2));
+    CHECK(node.counters().device_emcy_code[kDeviceP2] == (dlc >= 2 ? 0x5010 : dlc == 1 ? 0xFF10 : 0xFFFF));
+  }
 }

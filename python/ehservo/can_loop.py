@@ -19,6 +19,11 @@ steps the loop one SYNC period at a time, k = 0, 1, …, t = k · sync_period_s:
    the frames the node sent, and the rig's answers are pending on the
    controller side when step 1 of the next period reads them.
 
+A controller process that dies and starts again (``restarts``) is a node
+dropped at one tick, so that nothing more comes from it, and a new
+``ControllerNode`` from a later tick on, which, like a new process's socket,
+sees nothing of what the bus carried before it.
+
 No thread, no wall clock: two runs give identical traces.
 """
 
@@ -76,7 +81,8 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
                    eds_dir: Optional[str | Path] = None, transport_failures: Iterable[float] = (),
                    read_failures: Iterable[float] = (), stalls: Iterable[tuple[float, int]] = (),
                    scenario_overrides: Sequence[tuple[str, str]] = (),
-                   start_position_m: Optional[float] = None, stop_s: Optional[float] = None) -> dict:
+                   start_position_m: Optional[float] = None, stop_s: Optional[float] = None,
+                   restarts: Iterable[tuple[float, float]] = ()) -> dict:
     """Runs the controller node against the simulated rig for `duration_s` (whole SYNC periods).
 
     faults: fault specs for the rig (``ehservo.rig.parse_fault`` strings or FaultSpecs);
@@ -90,14 +96,17 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
     stop_s: the time (s) before whose tick ``node.stop()`` is called, as ehservo-rt does on a stop signal;
     stalls: (time s, periods) pairs: from the tick at that rig time on, the node's clock is that many
     periods ahead, as after a loop that did not run for them (the rig, lock-step with SYNC, saw
-    none of them; the node's t is rig time plus every stall so far).
+    none of them; the node's t is rig time plus every stall so far);
+    restarts: (kill s, restart s) pairs: the node is killed before the tick at kill s (no stop, no frame
+    more) and a new one starts at the tick at restart s, as after a SIGKILL and a new process.
 
     Returns numpy arrays per tick — t, t_run, x1d, x1, e = x1 − x1d (all as the node saw
     them: x1 is the position it used, from the previous SYNC), u, phase, valve (the valve
     state the node decoded), control_word and setpoint_counts of the valve RPDO it sent
     (−1 if none), emcy_sent, safe_confirmed (after each tick's receive) — the per-tick lists samples, faults_trace, counters_trace,
     emcy (k, t, error code, fault bit, error register, detail of every EMCY the node sent), the node's final
-    counters and faults, the rig's record (``rig``) and the node itself (``node``).
+    counters and faults, the rig's record (``rig``) and the node itself (``node``; every node of a run
+    with restarts in ``nodes``). While no node runs, phase is "dead", the numbers NaN and no RPDO is sent.
     """
     rig_config = _core.load_rig(str(rig_path), list(scenario_overrides))
     period = float(rig_config.can_map()["bus"]["sync_period_s"])
@@ -116,12 +125,22 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
     controller_bus = can.Bus(interface="virtual", channel=channel)
     rig_bus = can.Bus(interface="virtual", channel=channel)
     node = _core.ControllerNode(rig_config)
+    node_counters_zero = node.counters
     samples, faults_trace, counters_trace, phases, valves = [], [], [], [], []
     control_words = np.full(ticks, -1, dtype=np.int64)
     setpoints = np.full(ticks, -1, dtype=np.int64)
     emcy = []
     confirmed = np.zeros(ticks, dtype=bool)
     stop_tick = None if stop_s is None else _tick_of(stop_s, period)
+    kills: dict[int, int] = {}
+    for kill_s, restart_s in restarts:
+        if not restart_s > kill_s:
+            raise ValueError(f"a restart must come after its kill, got kill {kill_s!r} s, restart {restart_s!r} s")
+        kills[_tick_of(kill_s, period)] = _tick_of(restart_s, period)
+    nodes = [node]
+    restart_tick = None
+    dead_sample = {key: math.nan for key in node.sample}
+    dead_sample["valve"] = "-"
 
     def receive_pending(t: float) -> None:
         while (msg := controller_bus.recv(timeout=0)) is not None:
@@ -135,6 +154,23 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
                 ahead += jumps.get(k, 0)
                 t = (k + ahead) * period
                 rig.advance_clock(t)  # the valve's heartbeat consumer: on the node's clock, stalls included
+                if k in kills:
+                    node, restart_tick = None, kills[k]
+                if node is None and k == restart_tick:
+                    while controller_bus.recv(timeout=0) is not None:  # a new process's socket: nothing from before
+                        pass
+                    node = _core.ControllerNode(rig_config)
+                    nodes.append(node)
+                if node is None:
+                    while controller_bus.recv(timeout=0) is not None:
+                        pass
+                    rig.poll(0)
+                    samples.append(dead_sample)
+                    faults_trace.append([])
+                    counters_trace.append(counters_trace[-1] if counters_trace else node_counters_zero)
+                    phases.append("dead")
+                    valves.append("-")
+                    continue
                 if schedule.get(k) == "before_receive":
                     node.reset_faults(t)
                 if k in read_failing:
@@ -200,9 +236,10 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
         "samples": samples,
         "faults_trace": faults_trace,
         "counters_trace": counters_trace,
-        "counters": node.counters,
-        "faults": node.faults,
+        "counters": nodes[-1].counters,
+        "faults": nodes[-1].faults,
         "rig": record,
-        "node": node,
+        "node": nodes[-1],
+        "nodes": nodes,
         "period_s": period,
     }

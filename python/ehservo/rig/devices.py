@@ -35,6 +35,9 @@ VALVE_DEVICE_MODE = (0x6042, 0)  # 1: setpoint via bus
 VALVE_CONTROL_MODE = (0x6043, 0)  # 2: spool position, closed loop
 VALVE_SETPOINT = (0x6300, 1)
 VALVE_ACTUAL = (0x6301, 1)
+# The rig valve's vendor object: its reaction to a consumer heartbeat timeout (valve.eds).
+VALVE_CONSUMER_REACTION = (0x2100, 0)
+ERROR_BEHAVIOUR = (0x1029, 1)  # CiA 301: the NMT state a device takes on a communication error
 SIGNALS = {
     "valve": ("spool",),
     "position_sensor": ("position", "velocity"),

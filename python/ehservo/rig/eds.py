@@ -6,7 +6,8 @@ the device can be configured as rig.toml says: it is the device rig.toml names
 (device type, vendor id, product code), it has the PDO records rig.toml's layout
 needs with room for its entries, every object rig.toml maps exists, can be mapped
 and has the data type of the coding rig.toml gives it, and the objects the master
-writes (heartbeat times, the valve's modes) exist and are writable.
+writes (heartbeat times, the error behaviour, the valve's modes and its reaction to
+a silent controller) exist and are writable.
 """
 
 from __future__ import annotations
@@ -103,9 +104,14 @@ def check_device_eds(device: str, od, params: dict, *, eds_path: str, rig_path: 
             problems.append(f"{eds_path}: {obj} is {_TYPE_NAMES.get(entry.data_type, hex(entry.data_type))}, but "
                             f"{rig_path} {where} codes it as {_TYPE_NAMES[data_type]}")
     written = [(0x1017, 0, "producer heartbeat time", "heartbeat_period_s"),
-               (0x1016, 1, "consumer heartbeat time", "consumer_heartbeat_time_s")]
+               (0x1016, 1, "consumer heartbeat time", "consumer_heartbeat_time_s"),
+               (0x1029, 1, "error behaviour", "communication_error_behaviour")]
     if device == "valve":
         written += [(0x6042, 0, "device mode", "device_mode"), (0x6043, 0, "control mode", "control_mode")]
+        reaction = params["consumer_timeout_reaction"]
+        if reaction["object_index"]:
+            written.append((reaction["object_index"], reaction["object_subindex"], "consumer timeout reaction",
+                            "consumer_timeout_reaction.object_index"))
     for index, sub, what, key in written:
         entry = _entry(od, index, sub)
         if entry is None or "w" not in entry.access_type:

@@ -2,8 +2,9 @@
 (``parse_fault``), and the schedule the rig consults at each SYNC
 (``FaultSchedule``): windows in which a device drops its heartbeat, freezes
 its TPDO or reports a given value, answers with another make's identity or
-refuses the controller's write of an object, or the valve cannot leave INIT;
-and one-off events (a valve fault, garbage frames, an error frame)."""
+refuses the controller's write of an object, the valve cannot leave INIT or
+ignores its RPDO; and one-off events (a valve fault, garbage frames, an error
+frame, a reboot)."""
 
 from __future__ import annotations
 
@@ -27,15 +28,17 @@ from ehservo.rig.network import (
 )
 
 FAULT_KINDS = ("drop-heartbeat", "freeze", "garbage", "valve-fault", "implausible", "valve-not-ready",
-               "reboot", "power-on", "emcy", "bus-off", "error-passive", "bus-error", "identity", "sdo-abort")
+               "valve-ignores-rpdo", "reboot", "power-on", "emcy", "bus-off", "error-passive", "bus-error", "identity",
+               "sdo-abort")
 # The objects the controller configures by SDO (can/device_configuration.hpp), which sdo-abort may refuse:
 # nothing else of the rig writes them, so refusing them refuses the controller alone.
-CONFIGURED_OBJECTS = (0x1016, 0x1017, 0x1400, 0x1600, 0x1800, 0x1A00, 0x6042, 0x6043)
+CONFIGURED_OBJECTS = (0x1016, 0x1017, 0x1029, 0x1400, 0x1600, 0x1800, 0x1A00, 0x2100, 0x6042, 0x6043)
 ABORT_READ_ONLY = 0x06010002  # CiA 301: attempt to write a read only object
 
 FAULT_SPEC_HELP = (
     "drop-heartbeat:DEVICE@T[..T2], freeze:DEVICE@T[..T2], garbage[:COUNT[,SEED]]@T, valve-fault@T, "
-    "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], reboot:DEVICE@T, power-on:DEVICE@T, "
+    "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], valve-ignores-rpdo@T[..T2], "
+    "reboot:DEVICE@T, power-on:DEVICE@T, "
     "emcy:DEVICE=CODE@T, bus-off@T, error-passive@T, bus-error@T, identity:DEVICE=VENDOR_ID@T[..T2], "
     "sdo-abort:DEVICE=INDEX@T[..T2] "
     f"(DEVICE one of {', '.join(DEVICES)}; T rig time in s)")
@@ -79,7 +82,8 @@ def parse_fault(spec: str) -> FaultSpec:
     kind, _, arg = head.partition(":")
     if kind not in FAULT_KINDS:
         raise FaultSpecError(f"bad fault '{spec}': unknown kind '{kind}' (expected {FAULT_SPEC_HELP})")
-    windowed = kind in ("drop-heartbeat", "freeze", "implausible", "valve-not-ready", "identity", "sdo-abort")
+    windowed = kind in ("drop-heartbeat", "freeze", "implausible", "valve-not-ready", "valve-ignores-rpdo", "identity",
+                        "sdo-abort")
     if until_s is not None and not windowed:
         raise FaultSpecError(f"bad fault '{spec}': {kind} happens at one time, it takes no '..END'")
     if kind in ("drop-heartbeat", "freeze", "reboot", "power-on"):
@@ -154,6 +158,7 @@ class FaultSchedule:
         self._freeze: dict[str, list[_Window]] = {d: [] for d in DEVICES}
         self._implausible: dict[tuple[str, str], list[tuple[_Window, Any]]] = {}
         self._not_ready: list[_Window] = []
+        self._ignore_rpdo: list[_Window] = []
         self._identity: dict[str, list[tuple[_Window, int]]] = {d: [] for d in DEVICES}
         self._refused: dict[tuple[str, int], list[_Window]] = {}
         self._events: dict[int, list] = {}
@@ -170,6 +175,10 @@ class FaultSchedule:
 
     def valve_not_ready_at(self, k: int) -> bool:
         return any(w.active(k) for w in self._not_ready)
+
+    def valve_ignores_rpdo_at(self, k: int) -> bool:
+        """Whether the valve ignores an RPDO it would actuate at SYNC k."""
+        return any(w.active(k) for w in self._ignore_rpdo)
 
     def reported(self, device: str, signal_name: str, k: int, raw):
         """The raw value `device` reports for `signal_name` at SYNC k: `raw`, unless a fault overrides it."""
@@ -264,6 +273,12 @@ class FaultSchedule:
         """From at_s (until until_s) the valve cannot leave INIT (as with its supply off): enabling must time out."""
         self._not_ready.append(self._window(at_s, until_s))
 
+    def valve_ignores_rpdo(self, at_s: float = 0.0, *, until_s: Optional[float] = None) -> None:
+        """From at_s (until until_s) the valve ignores its RPDO, control word and setpoint alike (its
+        application hung, say), but keeps its NMT slave, its heartbeat and its heartbeat consumer: a valve
+        that does not obey the safe state, which the controller must escalate."""
+        self._ignore_rpdo.append(self._window(at_s, until_s))
+
     def garbage(self, at_s: float, count: int = 16, seed: int = 0) -> None:
         """At at_s, `count` garbage frames (seeded, ``garbage_frames``)."""
         if count < 1:
@@ -313,6 +328,8 @@ class FaultSchedule:
             self.valve_fault(f.at_s)
         elif f.kind == "valve-not-ready":
             self.valve_not_ready(f.at_s, until_s=f.until_s)
+        elif f.kind == "valve-ignores-rpdo":
+            self.valve_ignores_rpdo(f.at_s, until_s=f.until_s)
         elif f.kind == "reboot":
             self.reboot(f.device, f.at_s)
         elif f.kind == "power-on":

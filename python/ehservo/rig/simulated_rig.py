@@ -9,10 +9,13 @@ master and SYNC producer; the rig runs in lock-step with its SYNCs:
 
 * Boot: every device sends its boot-up message (0x700 + node, [0x00]) and
   enters PRE-OPERATIONAL; NMT Start (0x000 [0x01, node or 0]) makes it
-  OPERATIONAL. Heartbeats carry the NMT state; a device sends one on boot, on
-  every NMT state change (as CANopenNode does) and then every 0x1017 producer
-  heartbeat time, counted in SYNC periods. canopen's own heartbeat producer is
-  a wall-clock thread and is not used.
+  OPERATIONAL, Stop STOPPED. Heartbeats carry the NMT state; a device sends one
+  on boot, on every NMT state change (as CANopenNode does) and then every
+  0x1017 producer heartbeat time, counted in SYNC periods. canopen's own
+  heartbeat producer is a wall-clock thread and is not used. NMT Reset
+  Communication returns the communication objects (0x1000-0x1FFF) to their EDS
+  defaults and boots again, leaving the valve's device state machine where it
+  is (application state); Reset Node and a reboot start that over in INIT.
 * SYNC k (rig time t = k · sync_period_s): the valve's RPDO received since the
   last SYNC takes effect (synchronous RPDO, transmission type 1): its control
   word steps the device state machine, its setpoint becomes the spool command
@@ -26,9 +29,9 @@ master and SYNC producer; the rig runs in lock-step with its SYNCs:
 Nothing depends on wall time: the same frames give the same rehearsal on any
 machine. Faults are scheduled at rig times (``rig.faults``, a FaultSchedule:
 ``drop_heartbeat``, ``freeze``, ``garbage``, ``valve_fault``, ``implausible``,
-``valve_not_ready``, ``error_frame``; or ``rig.add_fault`` with the CLI's spec
-strings), and ``rig.record`` keeps what the rig saw and did, for tests and for
-the operator.
+``valve_not_ready``, ``valve_ignores_rpdo``, ``error_frame``; or ``rig.add_fault``
+with the CLI's spec strings), and ``rig.record`` keeps what the rig saw and did,
+for tests and for the operator.
 
 The scenario's position-noise block is not applied: the rig reports the plant's
 position itself (the rig scenario has no noise).
@@ -51,9 +54,11 @@ from ehservo import _core
 from ehservo.rig.devices import (
     DEVICES,
     EMCY_VALVE_FAULT,
+    ERROR_BEHAVIOUR,
     NMT_CODES,
     PERCENT_FULL_SCALE_COUNTS,
     VALVE_ACTUAL,
+    VALVE_CONSUMER_REACTION,
     VALVE_CONTROL_WORD,
     VALVE_DEVICE_MODE,
     VALVE_SETPOINT,
@@ -85,6 +90,7 @@ class RigRecord:
     control_word: Optional[int] = None  # of the last valve RPDO received
     setpoint_counts: Optional[int] = None
     control_words: list = field(default_factory=list)  # (t_s, control word, setpoint counts) of every valve RPDO
+    nmt_resets: list = field(default_factory=list)  # (t_s, device, command 0x81 or 0x82) every NMT reset taken
     nmt: dict = field(default_factory=dict)  # device → NMT state name
     heartbeats: dict = field(default_factory=dict)  # device → [(t_s, state)] sent, the boot-up included
     tpdos: dict = field(default_factory=dict)  # device → TPDOs sent
@@ -130,7 +136,9 @@ class SimulatedRig:
     then fails safe, a sensor goes PRE-OPERATIONAL; each sends EMCY 0x8130):
     watch_controller_in_real_time starts a thread on the monotonic clock (for
     a real bus, ``ehservo rig``); otherwise the caller advances that clock with
-    advance_clock(now_s) (the in-process loop, deterministic).
+    advance_clock(now_s) (the in-process loop, deterministic). How each reacts is
+    what the controller configured: its 0x1029.1 (the NMT state it takes) and,
+    for the valve, its vendor object 0x2100 (VALVE_CONSUMER_REACTION).
     """
 
     def __init__(self, rig_config, bus: can.BusABC, *, log: Optional[str | Path] = None,
@@ -330,9 +338,10 @@ class SimulatedRig:
 
     def _check_heartbeat_consumer(self, now_s: float) -> None:
         """Every device's heartbeat consumer at time now_s of its clock (monitoring starts with a controller
-        heartbeat, CiA 301): silent longer than its 0x1016 time, the valve drops to its fail-safe state
-        (FAULT_HOLD, spool centred) and writes its status word; a sensor goes PRE-OPERATIONAL (0x1029's
-        default for a communication error: its TPDO stops); each sends EMCY 0x8130."""
+        heartbeat, CiA 301): silent longer than its 0x1016 time, each sends EMCY 0x8130 and takes the NMT
+        state its 0x1029.1 says (0: PRE-OPERATIONAL if it was OPERATIONAL, its TPDO stops; 1: unchanged;
+        2: STOPPED); the valve also reacts as its 0x2100 says (1: FAULT_HOLD, spool at its hold setpoint,
+        centred; 2: FAULT_DISABLED, power stage off; 0, its factory default: not at all)."""
         with self._lock:
             last = self._last_controller_heartbeat
             checked, self._consumer_checked = self._consumer_checked, now_s
@@ -344,13 +353,13 @@ class SimulatedRig:
                 before = checked - last if checked is not None and checked >= last else None
                 self.record.consumer_trips.append((now_s, dev.name, now_s - last, before, limit))
                 if dev.name == "valve":
-                    if not self._dsm.state.is_fault:
-                        self._dsm.fault()
+                    reaction = dev.node.read(*VALVE_CONSUMER_REACTION)
+                    if reaction in (1, 2) and not self._dsm.state.is_fault:
+                        self._dsm.fault(ValveState.FAULT_HOLD if reaction == 1 else ValveState.FAULT_DISABLED)
                         self._write_valve_status()
-                elif dev.node.nmt.state == "OPERATIONAL":
-                    dev.node.nmt.state = "PRE-OPERATIONAL"
-                    dev.nmt_state = dev.node.nmt.state
-                    self.record.nmt[dev.name] = dev.nmt_state
+                behaviour = dev.node.read(*ERROR_BEHAVIOUR)
+                if behaviour == 0 and dev.node.nmt.state == "OPERATIONAL" or behaviour == 2:
+                    self._enter_nmt_state(dev, "PRE-OPERATIONAL" if behaviour == 0 else "STOPPED")
                 dev.node.write(0x1001, 0, 0x11)  # error register: generic + communication
                 self._emcy(dev, 0x8130, 0x11)  # heartbeat error
 
@@ -385,8 +394,9 @@ class SimulatedRig:
 
     # -- NMT and heartbeats ------------------------------------------------------
 
-    def _boot(self, dev: Device) -> None:
-        """Power-on or NMT reset: boot-up message, PRE-OPERATIONAL, the valve's DSM to INIT."""
+    def _boot(self, dev: Device, *, application: bool = True) -> None:
+        """Power-on or NMT reset: boot-up message, PRE-OPERATIONAL; with `application` (power-on, Reset Node)
+        the valve's DSM back to INIT too, not after Reset Communication, which resets communication alone."""
         dev.node.nmt.state = "INITIALISING"  # canopen sends the boot-up message (0x700 + node, [0x00])
         self.record.heartbeats[dev.name].append((self.t_s, NMT_CODES["INITIALISING"]))
         dev.node.nmt.state = "PRE-OPERATIONAL"
@@ -394,9 +404,17 @@ class SimulatedRig:
         dev.syncs_since_heartbeat = 0
         self.record.nmt[dev.name] = dev.nmt_state
         if dev.name == "valve":
-            self._dsm.boot()
             self._valve_rpdo = None
+            if application:
+                self._dsm.boot()
             self._write_valve_status()
+
+    def _enter_nmt_state(self, dev: Device, state: str) -> None:
+        """The device takes NMT `state` on its own (its 0x1029 reaction) and says so in a heartbeat."""
+        dev.node.nmt.state = state
+        dev.nmt_state = state
+        self.record.nmt[dev.name] = state
+        self._heartbeat(dev)
 
     def _power_on(self, dev: Device) -> None:
         """The device joins the bus (its NMT slave, SDO server and PDOs answer from now on) and boots."""
@@ -432,7 +450,8 @@ class SimulatedRig:
                 else:
                     for index in [i for i in dev.node.data_store if 0x1000 <= i <= 0x1FFF]:
                         del dev.node.data_store[index]
-                self._boot(dev)
+                self.record.nmt_resets.append((self.t_s, dev.name, command))
+                self._boot(dev, application=command == 0x81)
                 continue
             dev.nmt_state = state
             self.record.nmt[dev.name] = state
@@ -461,6 +480,9 @@ class SimulatedRig:
         valve = self.devices["valve"]
         if not valve.operational:
             self.record.ignored.append((self.t_s, pdo.cob_id, "RPDO while not OPERATIONAL"))
+            return
+        if self.faults.valve_ignores_rpdo_at(self._syncs):
+            self.record.ignored.append((self.t_s, pdo.cob_id, "RPDO ignored (valve-ignores-rpdo)"))
             return
         self._valve_rpdo = [(var.index, var.subindex, bytes(var.get_data())) for var in pdo.map]
         word = int.from_bytes(bytes(pdo.data[0:2]), "little")

@@ -48,7 +48,7 @@ class ValveDsm:
     NOT_READY until boot, then INIT. Towards a higher requested state it climbs
     one state per evaluation (INIT → DISABLED → HOLD → ACTIVE, each confirmed in
     the status word, as the controller walks it); dropping bits steps straight
-    back down to the requested state. ``fault()`` enters FAULT_HOLD; there, a
+    back down to the requested state. ``fault()`` enters FAULT_HOLD (or the fault state it is given); there, a
     control word without H leaves it in FAULT_DISABLED, and a rising edge of R
     (bit 3) together with D resets any FAULT_* state to DISABLED. While
     ``not_ready`` is set the valve cannot leave INIT (say, its supply is off).
@@ -63,9 +63,10 @@ class ValveDsm:
         self.state = ValveState.INIT
         self._last_control_word = 0
 
-    def fault(self) -> None:
+    def fault(self, state: ValveState = ValveState.FAULT_HOLD) -> None:
+        """Enters a fault state: FAULT_HOLD, or FAULT_DISABLED for a reaction that powers it off."""
         if not self.state.is_fault:
-            self.state = ValveState.FAULT_HOLD
+            self.state = state
 
     def evaluate(self, control_word: int) -> ValveState:
         previous, self._last_control_word = self._last_control_word, control_word

@@ -57,8 +57,13 @@ struct PdoSignal {
   }
 };
 
+// Object 0x1029.1 (CiA 301 error behaviour): the NMT state a device takes
+// on a communication error, its heartbeat consumer timing out among them.
+enum class CommunicationErrorBehaviour : std::uint8_t { kPreOperational = 0, kNoChange = 1, kStopped = 2 };
+
 // Every device heartbeats at 0x700 + node_id, is configured by SDO (its
-// identity checked, its heartbeat and PDOs written) and started by NMT.
+// identity checked, its heartbeat, error behaviour and PDOs written) and
+// started by NMT.
 struct DeviceParams {
   int node_id = 0;
   std::uint64_t device_type = 0;   // what its 0x1000 must read
@@ -71,6 +76,8 @@ struct DeviceParams {
   // Its 0x1016: the controller silent this long, the device reacts on its own
   // (the valve fails safe, a sensor goes PRE-OPERATIONAL): CiA 301 heartbeat consumer.
   Scalar consumer_heartbeat_time_s = 0.15;
+  // Its 0x1029.1: what the device does with its NMT state when that happens.
+  CommunicationErrorBehaviour communication_error_behaviour = CommunicationErrorBehaviour::kPreOperational;
 
   template <class V>
   void visit(V& v) {
@@ -83,6 +90,24 @@ struct DeviceParams {
     v("heartbeat_period_s", heartbeat_period_s);
     v("heartbeat_timeout_s", heartbeat_timeout_s);
     v("consumer_heartbeat_time_s", consumer_heartbeat_time_s);
+    v("communication_error_behaviour", communication_error_behaviour);
+  }
+};
+
+// A vendor object the node writes and reads back at start-up (index 0:
+// none): where a device keeps a setting its profile does not standardise.
+struct VendorSetting {
+  int object_index = 0;  // 0x2000-0x5FFF, the manufacturer-specific area; 0: the device has none
+  int object_subindex = 0;
+  int size = 1;  // bytes: 1, 2 or 4
+  std::uint64_t value = 0;
+
+  template <class V>
+  void visit(V& v) {
+    v("object_index", object_index);
+    v("object_subindex", object_subindex);
+    v("size", size);
+    v("value", value);
   }
 };
 
@@ -96,6 +121,10 @@ struct ValveParams {
   Scalar plausible_spool_max = 1.05;  // |actual| ≤ this × full scale
   int device_mode = 1;   // its 0x6042 (1: setpoint via the bus)
   int control_mode = 2;  // its 0x6043 (2: spool position, closed loop)
+  // The valve's own reaction to its heartbeat consumer timing out (the
+  // controller silent): CiA 408 leaves it to the maker, so it is a vendor
+  // object, named here from the valve's manual.
+  VendorSetting consumer_timeout_reaction;
 
   template <class V>
   void visit(V& v) {
@@ -105,6 +134,7 @@ struct ValveParams {
     v("plausible_spool_max", plausible_spool_max);
     v("device_mode", device_mode);
     v("control_mode", control_mode);
+    v.section("consumer_timeout_reaction", consumer_timeout_reaction);
   }
 };
 
@@ -137,9 +167,11 @@ struct BusParams {
   Scalar bitrate_bit_s = 1e6;
   Scalar sync_period_s = 1e-3;       // one SYNC, one control period
   int stale_sync_periods = 3;        // sensor data older than this many SYNCs is a fault
-  Scalar boot_time_s = 1.0;          // start (or reset) to every device configured, CiA 302-2's boot time
-  Scalar enable_timeout_s = 2.0;     // every device configured to valve ACTIVE, or it is a fault
-  Scalar shutdown_timeout_s = 0.2;   // at exit: the valve must confirm its safe state within this
+  // CiA 302-2's boot time, per device: from the start (or reset) to its
+  // boot-up, and from its boot-up to configured (a reboot after its
+  // configuration starts it again; one during it does not).
+  Scalar boot_time_s = 1.0;
+  Scalar enable_timeout_s = 2.0;     // every device first configured to running, or it is a fault
   Scalar sdo_timeout_s = 0.1;        // an SDO request unanswered this long fails the configuration
   Scalar heartbeat_period_s = 0.05;  // the controller's own heartbeat
   Scalar max_bus_load = 0.6;         // predicted worst-case load must stay below
@@ -152,15 +184,19 @@ struct BusParams {
     v("stale_sync_periods", stale_sync_periods);
     v("boot_time_s", boot_time_s);
     v("enable_timeout_s", enable_timeout_s);
-    v("shutdown_timeout_s", shutdown_timeout_s);
     v("sdo_timeout_s", sdo_timeout_s);
     v("heartbeat_period_s", heartbeat_period_s);
     v("max_bus_load", max_bus_load);
   }
 };
 
-// What the node watches while running, beyond timeouts and plausible ranges.
+// What the node watches, beyond timeouts and plausible ranges.
 struct SupervisionParams {
+  // The valve must report its safe state (power stage off) in answer to the
+  // safe RPDO within this many periods of the first one, at start-up and
+  // after a fault or a stop, or the node escalates (SYNC and heartbeat
+  // stopped, NMT Stop to the valve, so that its own watchdog takes over).
+  int safe_state_periods = 10;
   int read_error_limit = 3;                  // transport read errors in a row that latch a fault
   Scalar spool_following_band = 0.1;         // |0x6301 − 0x6300| of the valve, as a share of full scale,
   Scalar spool_following_time_s = 0.02;      // beyond the band this long latches a fault
@@ -169,6 +205,7 @@ struct SupervisionParams {
 
   template <class V>
   void visit(V& v) {
+    v("safe_state_periods", safe_state_periods);
     v("read_error_limit", read_error_limit);
     v("spool_following_band", spool_following_band);
     v("spool_following_time_s", spool_following_time_s);

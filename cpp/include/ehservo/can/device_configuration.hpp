@@ -1,9 +1,10 @@
 // What the node writes to and checks on each device at start-up, from the rig
 // file (CiA 302-2 style boot-up): its identity read and checked, its
-// heartbeat producer and its consumer watching the controller, its
+// heartbeat producer, its consumer watching the controller and what it does
+// when that times out (0x1029.1, and the valve's own vendor reaction), its
 // PDOs' communication and mapping parameters, the valve's device and control
-// modes. Each write is read back. A plain list, built once; the node runs it
-// with an SdoClient per device.
+// modes. Each write is read back. A plain list, built once; DeviceStartup
+// runs it with an SdoClient, in PRE-OPERATIONAL (after the device's boot-up).
 #pragma once
 
 #include <cmath>
@@ -24,8 +25,15 @@ struct ConfigStep {
   const char* what = "";
 };
 
+// The steps of one PDO: invalidate, clear, its entries, count, transmission type, validate.
+inline constexpr int pdo_steps(int entries) noexcept { return 5 + entries; }
+
 struct DeviceConfigurationPlan {
-  static constexpr int kMaxSteps = 24;  // the longest plan, the valve's, has 19
+  // The longest plan, the valve's: identity (3), heartbeat producer,
+  // consumer and error behaviour (3), TPDO and RPDO of two entries each,
+  // device mode, control mode and its consumer-timeout reaction (3). A
+  // C++ test builds it and checks the count.
+  static constexpr int kMaxSteps = 3 + 3 + 2 * pdo_steps(2) + 3;
   ConfigStep steps[kMaxSteps];
   int count = 0;
 
@@ -78,6 +86,8 @@ inline DeviceConfigurationPlan configuration_plan(const CanMap& m, int d) noexce
            static_cast<std::uint32_t>(m.bus.controller_node_id) << 16 |
                static_cast<std::uint32_t>(std::lround(dev.consumer_heartbeat_time_s * 1000)),
            "consumer heartbeat time, watching the controller");
+  plan.add(true, 0x1029, 1, 1, static_cast<std::uint32_t>(dev.communication_error_behaviour),
+           "error behaviour on a communication error (the controller silent among them)");
   std::uint32_t entries[4];
   if (d == 0) {
     entries[0] = detail::mapping_entry(cia408::kIndexStatusWord, 0, 16);
@@ -88,6 +98,10 @@ inline DeviceConfigurationPlan configuration_plan(const CanMap& m, int d) noexce
     detail::add_pdo(plan, 0x1400, 0x1600, m.valve.rpdo_cob_id, entries, 2);
     plan.add(true, cia408::kIndexDeviceMode, 0, 1, static_cast<std::uint32_t>(m.valve.device_mode), "device mode");
     plan.add(true, cia408::kIndexControlMode, 0, 1, static_cast<std::uint32_t>(m.valve.control_mode), "control mode");
+    const VendorSetting& reaction = m.valve.consumer_timeout_reaction;
+    if (reaction.object_index != 0)
+      plan.add(true, static_cast<std::uint16_t>(reaction.object_index), static_cast<std::uint8_t>(reaction.object_subindex),
+               static_cast<std::uint8_t>(reaction.size), reaction.value, "the valve's reaction to the controller silent");
     return plan;
   }
   // The sensors' signals in byte order (validation asks them to tile the PDO).
@@ -111,8 +125,9 @@ inline DeviceConfigurationPlan configuration_plan(const CanMap& m, int d) noexce
 
 // Why a device's configuration failed, for the operator (the first step that did).
 struct ConfigFailure {
-  // kTimeout: it answered the device type, then fell silent; kBootTime: not
-  // configured within bus.boot_time_s (never answered, or kept rebooting).
+  // kTimeout: a request unanswered within bus.sdo_timeout_s; kBootTime: no
+  // boot-up, or not configured, within bus.boot_time_s (absent, or rebooting
+  // over and over).
   enum Kind : std::uint8_t { kNone, kMismatch, kAbort, kTimeout, kBootTime };
   Kind kind = kNone;
   ConfigStep step;

@@ -33,6 +33,13 @@ struct EnumNames<SignalEncoding> {
       {"int16", SignalEncoding::kInt16}, {"int32", SignalEncoding::kInt32}, {"real32", SignalEncoding::kReal32}};
 };
 template <>
+struct EnumNames<CommunicationErrorBehaviour> {
+  static constexpr std::pair<const char*, CommunicationErrorBehaviour> values[] = {
+      {"pre-operational", CommunicationErrorBehaviour::kPreOperational},
+      {"no-change", CommunicationErrorBehaviour::kNoChange},
+      {"stopped", CommunicationErrorBehaviour::kStopped}};
+};
+template <>
 struct EnumNames<ControllerKind> {
   static constexpr std::pair<const char*, ControllerKind> values[] = {
       {"ppnarc", ControllerKind::kPpnarc}, {"arc_eso_nn", ControllerKind::kArcEsoNn}, {"pid", ControllerKind::kPid}};

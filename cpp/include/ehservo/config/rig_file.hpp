@@ -64,7 +64,6 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
   v.positive("bus.heartbeat_period_s", b.heartbeat_period_s);
   v.positive("bus.boot_time_s", b.boot_time_s);
   v.positive("bus.enable_timeout_s", b.enable_timeout_s);
-  v.greater("bus.shutdown_timeout_s", b.shutdown_timeout_s, "2 × sync_period_s", 2 * b.sync_period_s);
   v.positive("bus.max_bus_load", b.max_bus_load);
   if (b.stale_sync_periods < 1) v.fail("bus.stale_sync_periods", std::to_string(b.stale_sync_periods) + " must be >= 1");
   if (controller_period_s && std::abs(*controller_period_s - b.sync_period_s) > 1e-12 * b.sync_period_s)
@@ -145,6 +144,24 @@ inline void validate_can_map(Validator& v, const CanMap& m, std::optional<Scalar
     if (mode < -128 || mode > 127) v.fail(key, std::to_string(mode) + " does not fit its INTEGER8 object");
   v.positive("bus.sdo_timeout_s", b.sdo_timeout_s);
   const SupervisionParams& sv = m.supervision;
+  // The first answer that can confirm comes before the tick two periods after the first safe RPDO.
+  if (sv.safe_state_periods < 2)
+    v.fail("supervision.safe_state_periods", std::to_string(sv.safe_state_periods) +
+                                                 " must be >= 2: the valve's first answer to the safe RPDO can come "
+                                                 "only before the second tick after it");
+  const VendorSetting& reaction = m.valve.consumer_timeout_reaction;
+  const std::string rk = "valve.consumer_timeout_reaction";
+  if (reaction.object_index != 0 && (reaction.object_index < 0x2000 || reaction.object_index > 0x5FFF))
+    v.fail(rk + ".object_index", std::to_string(reaction.object_index) +
+                                     " must be 0 (the valve has none) or a manufacturer-specific object in "
+                                     "[0x2000, 0x5FFF]");
+  if (reaction.object_subindex < 0 || reaction.object_subindex > 0xFF)
+    v.fail(rk + ".object_subindex", std::to_string(reaction.object_subindex) + " must lie in [0, 255]");
+  if (reaction.size != 1 && reaction.size != 2 && reaction.size != 4)
+    v.fail(rk + ".size", std::to_string(reaction.size) + " must be 1, 2 or 4 bytes");
+  else if (reaction.value >= (std::uint64_t{1} << (8 * reaction.size)))
+    v.fail(rk + ".value", std::to_string(reaction.value) + " does not fit its " + std::to_string(reaction.size) +
+                              " byte" + (reaction.size == 1 ? "" : "s"));
   if (sv.read_error_limit < 1)
     v.fail("supervision.read_error_limit", std::to_string(sv.read_error_limit) + " must be >= 1");
   v.positive("supervision.spool_following_band", sv.spool_following_band);

@@ -31,10 +31,12 @@
 
 namespace ehservo {
 
-// The schema versions this build reads. Rig files are at 2: version 2 added
-// can_interface.
+// The schema versions this build reads. Rig files are at 3: version 2 added
+// can_interface; 3 each device's communication_error_behaviour (0x1029.1),
+// the valve's consumer_timeout_reaction and supervision.safe_state_periods,
+// and dropped bus.shutdown_timeout_s (the node escalates instead).
 inline constexpr std::int64_t kScenarioSchemaVersion = 1;
-inline constexpr std::int64_t kRigSchemaVersion = 2;
+inline constexpr std::int64_t kRigSchemaVersion = 3;
 
 struct ConfigIssue {
   std::string file;
