@@ -291,7 +291,9 @@ def restart_controller(rig: Path, results: Path, node_ids, track_s: float, contr
         "valve_tpdos_until_active": len(valve_until_active),
         "nmt_commands": nmt,
         "resets_after_a_sync": bool(syncs) and all(i > syncs[0] for i, command, _ in nmt if command == 0x82),
-        "valve_consumer_tripped": any(f[1] == 0x080 + node_ids[0] and f[2][:2] == b"\x30\x81" for f in frames),
+        # between A's death and B's first ACTIVE RPDO (after B exits the rig runs on alone, and it trips then)
+        "valve_consumer_tripped": any(f[1] == 0x080 + node_ids[0] and f[2][:2] == b"\x30\x81"
+                                      for f in (after[:b_boot + first_active] if first_active is not None else after)),
         "restarted_exit": b.returncode if b is not None else None,
         "restarted_output": b_out,
         "rig_output": rig_out,

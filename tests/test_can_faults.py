@@ -667,3 +667,15 @@ def test_a_sensor_that_falls_silent_while_enabling_holds_the_node_until_it_answe
     assert result["faults"] == [] and np.all(phase[frozen:start] == "enabling")
     assert start == resumed + 1  # its TPDO answering SYNC `resumed` is received at the next tick
     assert result["x1"][start] == pytest.approx(result["rig"].states[resumed][0], abs=1e-7)
+
+
+def test_a_device_rebooting_again_and_again_cannot_hold_the_start_up_past_the_enable_timeout():
+    # Each reboot comes after its configuration, so each gets its own boot time; the enable timeout runs from
+    # the first time every device was configured and is not re-armed by them.
+    reboots = [f"reboot:position_sensor@{t / 10:.1f}" for t in range(3, 30, 3)]
+    result = run_in_process(RIG, 2.2, faults=["valve-not-ready@0"] + reboots)
+    k = detection(result, "enable_timeout")
+    first_configured = int(np.argmax(result["phase"] == "enabling"))
+    assert first_configured < periods(0.3) and k == first_configured + periods(MAP["bus"]["enable_timeout_s"]) + 1
+    assert result["counters"]["nmt_starts"] == 4 + 6  # the reboots at 0.3 … 1.8 s, before the timeout, started again
+

@@ -43,7 +43,8 @@ def rehearsal(tmp_path_factory):
         cwd=ROOT, timeout=600, results=results)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     for f in results.iterdir():
-        shutil.copy(f, ARTIFACTS / f.name)
+        if f.is_file():  # log_is_a_directory is one on purpose
+            shutil.copy(f, ARTIFACTS / f.name)
     assert run.returncode == 0, run.stdout + run.stderr
     data = json.loads((results / "hil.json").read_text())
     data["rig"] = ehservo._core.load_rig(str(rig))
@@ -127,7 +128,8 @@ def test_a_restarted_controller_takes_the_valve_out_of_active_with_its_first_syn
     assert r["first_rpdo"] == [0x0001, 0] and r["first_rpdo_before_first_sync"]  # DISABLED with its first SYNC
     assert r["rpdo_every_period"]
     # from the TPDO answering B's second SYNC on, until B's first ACTIVE RPDO: never ACTIVE, the spool at 0
-    assert r["valve_tpdos_until_active"] > 10
+    # (PRE-OPERATIONAL while it is reset and configured, it sends none: those of the confirmation and the walk)
+    assert r["valve_tpdos_until_active"] >= 3
     assert set(r["valve_states_until_active"]) <= {0x8, 0x9, 0xB}  # INIT, DISABLED, HOLD
     assert r["valve_spool_until_active"] == [0]
     assert r["disabled_then_hold_before_active"] and set(r["words_before_active"]) <= {0x0001, 0x0003, 0x0009}

@@ -816,3 +816,21 @@ TEST_CASE("ControllerNode: an EMCY of any length on a device's EMCY COB-ID latch
     CHECK(node.counters().device_emcy_code[kDeviceP2] == (dlc >= 2 ? 0x5010 : dlc == 1 ? 0xFF10 : 0xFFFF));
   }
 }
+
+TEST_CASE("ControllerNode: a valve reporting HOLD that no command of the node's asked for is never taken as ready") {
+  // A state a dead master left (the valve ignoring its RPDOs, silent while PRE-OPERATIONAL at the start-up):
+  // HOLD in answer to DISABLED is not obeying, so the walk never reaches its end; the enable timeout latches,
+  // and the valve, still HOLD, does not confirm the safe state either: escalated.
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  Peers peers(map);
+  peers.valve = cia408::ValveState::kHold;
+  peers.valve_ignores_rpdo = true;
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return node.escalated(); }, 3000);
+  CHECK(node.escalated());
+  CHECK((node.faults() & fault_bit(kFaultEnableTimeout)) != 0);
+  for (const auto& [k, w] : drive.words) CHECK((w & 0x7) != cia408::kCommandActive);
+}

@@ -402,6 +402,7 @@ class SimulatedRig:
         dev.node.nmt.state = "PRE-OPERATIONAL"
         dev.nmt_state = dev.node.nmt.state
         dev.syncs_since_heartbeat = 0
+        dev.node.nmt.start_heartbeat(dev.node.read(0x1017, 0))  # its producer heartbeat as its 0x1017 now says
         self.record.nmt[dev.name] = dev.nmt_state
         if dev.name == "valve":
             self._valve_rpdo = None
