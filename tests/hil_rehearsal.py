@@ -108,6 +108,15 @@ def rig_ready(recorder: BusRecorder, rig_node_ids, timeout_s: float) -> bool:
     return all(recorder.wait_for(lambda f, n=n: f[1] == 0x700 + n, timeout_s) for n in rig_node_ids)
 
 
+def start_running_controller(recorder: BusRecorder, rig: Path, node_ids, telemetry: Path, duration_s: float = 600.0):
+    """Once the rig is up, ehservo-rt started and waited for until its first ACTIVE RPDO:
+    (rig ready, the controller's process, it runs)."""
+    ready = rig_ready(recorder, node_ids, 120)
+    rt = start_controller(rig, duration_s, telemetry)
+    running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+    return ready, rt, running
+
+
 def read_telemetry(path: Path) -> list[dict]:
     with path.open() as f:
         return list(csv.DictReader(f))
@@ -117,10 +126,8 @@ def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> d
     recorder = BusRecorder(results / "bus_track_then_kill.asc")
     rig_proc = start_rig(rig)
     try:
-        ready = rig_ready(recorder, node_ids, 120)
         telemetry = results / "telemetry_track_then_kill.csv"
-        rt = start_controller(rig, track_s + 4.0, telemetry)
-        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        ready, rt, running = start_running_controller(recorder, rig, node_ids, telemetry, track_s + 4.0)
         time.sleep(track_s)
         t_kill = time.time()
         rig_proc.send_signal(signal.SIGKILL)
@@ -166,9 +173,8 @@ def kill_controller(rig: Path, results: Path, node_ids, track_s: float, controll
     rig_proc = start_rig(rig)
     valve_emcy = 0x080 + node_ids[0]
     try:
-        ready = rig_ready(recorder, node_ids, 120)
-        rt = start_controller(rig, 600.0, results / "telemetry_kill_controller.csv")
-        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        telemetry = results / "telemetry_kill_controller.csv"
+        ready, rt, running = start_running_controller(recorder, rig, node_ids, telemetry)
         time.sleep(track_s)
         rt.send_signal(signal.SIGKILL)
         rt.wait()
@@ -198,9 +204,8 @@ def stop_controller(rig: Path, results: Path, node_ids, track_s: float, signum: 
     recorder = BusRecorder(results / f"bus_{name.lower()}_controller.asc")
     rig_proc = start_rig(rig)
     try:
-        ready = rig_ready(recorder, node_ids, 120)
-        rt = start_controller(rig, 600.0, results / f"telemetry_{name.lower()}_controller.csv")
-        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        telemetry = results / f"telemetry_{name.lower()}_controller.csv"
+        ready, rt, running = start_running_controller(recorder, rig, node_ids, telemetry)
         time.sleep(track_s)
         rt.send_signal(signum)
         rt_out, _ = rt.communicate(timeout=60)
@@ -235,9 +240,7 @@ def restart_controller(rig: Path, results: Path, node_ids, track_s: float, contr
     rig_proc = start_rig(rig)
     b = None
     try:
-        ready = rig_ready(recorder, node_ids, 120)
-        a = start_controller(rig, 600.0, results / "telemetry_restart_a.csv")
-        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        ready, a, running = start_running_controller(recorder, rig, node_ids, results / "telemetry_restart_a.csv")
         time.sleep(track_s)
         a.send_signal(signal.SIGKILL)
         a.wait()
@@ -309,9 +312,7 @@ def unconfirmed_with_a_failing_log(rig: Path, results: Path, node_ids) -> dict:
     (log / "keep").write_text("a file, so that the directory is not empty\n")
     rig_proc = start_rig(rig)
     try:
-        ready = rig_ready(recorder, node_ids, 120)
-        rt = start_controller(rig, 600.0, log)
-        running = recorder.wait_for(lambda f: f[1] == VALVE_RPDO and control_word(f[2]) == ACTIVE_CONTROL_WORD, 60)
+        ready, rt, running = start_running_controller(recorder, rig, node_ids, log)
         rig_proc.send_signal(signal.SIGKILL)
         rig_proc.wait()
         rt_out, _ = rt.communicate(timeout=120)

@@ -636,7 +636,8 @@ def test_a_valve_that_ignores_the_safe_rpdo_is_escalated_at_the_exact_tick_and_i
     assert rig.valve_state == "FAULT_HOLD"
     escalated_s, beat = (k + n) * H, MAP["bus"]["heartbeat_period_s"]
     for d, t in trips.items():  # its consumer time after the node's last heartbeat (at most a period before)
-        assert escalated_s - beat + MAP[d]["consumer_heartbeat_time_s"] < t <= escalated_s + MAP[d]["consumer_heartbeat_time_s"] + H
+        consumer = MAP[d]["consumer_heartbeat_time_s"]
+        assert escalated_s - beat + consumer < t <= escalated_s + consumer + H
 
 
 def test_a_stop_with_a_valve_that_ignores_the_rpdo_escalates_instead_of_confirming():

@@ -128,15 +128,22 @@ def test_check_config_refuses_an_incomplete_rig(tmp_path, edit, message):
     assert "1 problem in the configuration" in run.stderr and message in run.stderr
 
 
+def _sim_running_until_a_signal(log: Path, logged_bytes: int) -> subprocess.Popen:
+    """ehservo-rt --sim --duration inf, once its loop has logged `logged_bytes` of telemetry."""
+    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf", "--log", log],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("ehservo-rt: rig, controller C1")  # the loop is about to start
+    partial = log.with_name(log.name + ".partial")
+    while not partial.exists() or partial.stat().st_size < logged_bytes:
+        assert proc.poll() is None, proc.stderr.read()
+    return proc
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT])
 def test_duration_inf_runs_until_a_signal_and_logs_every_period_through_the_ring(tmp_path, signum):
     log = tmp_path / "telemetry.csv"
-    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf", "--log", log],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _sim_running_until_a_signal(log, 20000)
     try:
-        assert proc.stdout.readline().startswith("ehservo-rt: rig, controller C1")  # the loop is about to start
-        while not (tmp_path / "telemetry.csv.partial").exists() or (tmp_path / "telemetry.csv.partial").stat().st_size < 20000:
-            assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signum)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -163,13 +170,8 @@ def test_only_the_loops_thread_takes_the_stop_signals(tmp_path):
     # The issue as measured: the telemetry thread started before the handlers were installed and blocked no
     # signal, so a stop signal could land on it.
     stops = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT}
-    log = tmp_path / "telemetry.csv"
-    proc = subprocess.Popen([str(RT), "--config", RIG, "--sim", "--duration", "inf", "--log", log],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _sim_running_until_a_signal(tmp_path / "telemetry.csv", 2000)
     try:
-        assert proc.stdout.readline().startswith("ehservo-rt: rig, controller C1")  # the loop is about to start
-        while not (tmp_path / "telemetry.csv.partial").exists() or (tmp_path / "telemetry.csv.partial").stat().st_size < 2000:
-            assert proc.poll() is None, proc.stderr.read()
         threads = sorted(int(t) for t in os.listdir(f"/proc/{proc.pid}/task"))
         blocked = {tid: _blocked_signals(proc.pid, tid) for tid in threads}
         proc.send_signal(signal.SIGTERM)

@@ -533,6 +533,11 @@ struct Drive {
     for (int i = 0; i < max_ticks && !done(); ++i) tick();
     return k;
   }
+  // Starts the node at this tick's time and ticks it until it runs (or is safe).
+  int start_until_running() {
+    node.start(t());
+    return until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; });
+  }
 };
 
 int index_of(const NodeFrames& out, std::uint32_t id) {
@@ -563,8 +568,7 @@ TEST_CASE("ControllerNode: restarted while the dead master left the valve ACTIVE
   peers.x = 0.002;  // off the reference: A's PID commands a valve opening
   ControllerNode<Pid> a = pid_node(rig);
   Drive<ControllerNode<Pid>> da(a, peers, 0);
-  a.start(0.0);
-  da.until([&] { return a.phase() == NodePhase::kRunning; });
+  da.start_until_running();
   for (int i = 0; i < 50; ++i) da.tick();
   REQUIRE(a.phase() == NodePhase::kRunning);
   REQUIRE(peers.valve == cia408::ValveState::kActive);
@@ -671,8 +675,7 @@ TEST_CASE("ControllerNode: a valve ignoring the safe RPDO is escalated at the ex
   Peers peers(map);
   ControllerNode<Pid> node = pid_node(rig);
   Drive<ControllerNode<Pid>> drive(node, peers, 0);
-  node.start(0.0);
-  drive.until([&] { return node.phase() == NodePhase::kRunning; });
+  drive.start_until_running();
   for (int i = 0; i < 20; ++i) drive.tick();
   peers.valve_ignores_rpdo = true;
   peers.p1 = std::nan("");  // a fault: implausible_p1, seen in the next tick
@@ -713,8 +716,7 @@ TEST_CASE("ControllerNode: a valve that leaves its confirmed safe state by itsel
   Peers peers(map);
   ControllerNode<Pid> node = pid_node(rig);
   Drive<ControllerNode<Pid>> drive(node, peers, 0);
-  node.start(0.0);
-  drive.until([&] { return node.phase() == NodePhase::kRunning; });
+  drive.start_until_running();
   node.stop();
   drive.until([&] { return node.safe_confirmed() || node.escalated(); }, 20);
   REQUIRE(node.safe_confirmed());
@@ -734,8 +736,7 @@ TEST_CASE("ControllerNode: restarted with a valve that ignores the RPDO, the sta
   Peers peers(map);
   ControllerNode<Pid> a = pid_node(rig);
   Drive<ControllerNode<Pid>> da(a, peers, 0);
-  a.start(0.0);
-  da.until([&] { return a.phase() == NodePhase::kRunning; });
+  da.start_until_running();
   for (int i = 0; i < 10; ++i) da.tick();
   peers.valve_ignores_rpdo = true;
   ControllerNode<Pid> b = pid_node(rig);
