@@ -122,11 +122,11 @@ def read_telemetry(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> dict:
-    recorder = BusRecorder(results / "bus_track_then_kill.asc")
+def kill_the_rig_under_the_controller(rig: Path, recorder: BusRecorder, node_ids, telemetry: Path, track_s: float):
+    """The rig and ehservo-rt running, the rig killed `track_s` after the controller's first ACTIVE RPDO, the
+    controller waited for: (rig ready, it ran, the kill's wall time, the controller's process and output)."""
     rig_proc = start_rig(rig)
     try:
-        telemetry = results / "telemetry_track_then_kill.csv"
         ready, rt, running = start_running_controller(recorder, rig, node_ids, telemetry, track_s + 4.0)
         time.sleep(track_s)
         t_kill = time.time()
@@ -137,6 +137,13 @@ def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> d
         if rig_proc.poll() is None:
             rig_proc.kill()
         recorder.close()
+    return ready, running, t_kill, rt, rt_out
+
+
+def track_then_kill_rig(rig: Path, results: Path, node_ids, track_s: float) -> dict:
+    recorder = BusRecorder(results / "bus_track_then_kill.asc")
+    telemetry = results / "telemetry_track_then_kill.csv"
+    ready, running, t_kill, rt, rt_out = kill_the_rig_under_the_controller(rig, recorder, node_ids, telemetry, track_s)
     frames = recorder.frames
     # The detection, counted in SYNC periods on the bus: SYNCs from the rig's last
     # frame to the controller's first safe-state RPDO.
@@ -310,16 +317,7 @@ def unconfirmed_with_a_failing_log(rig: Path, results: Path, node_ids) -> dict:
     log = results / "log_is_a_directory"
     log.mkdir(exist_ok=True)
     (log / "keep").write_text("a file, so that the directory is not empty\n")
-    rig_proc = start_rig(rig)
-    try:
-        ready, rt, running = start_running_controller(recorder, rig, node_ids, log)
-        rig_proc.send_signal(signal.SIGKILL)
-        rig_proc.wait()
-        rt_out, _ = rt.communicate(timeout=120)
-    finally:
-        if rig_proc.poll() is None:
-            rig_proc.kill()
-        recorder.close()
+    ready, running, _, rt, rt_out = kill_the_rig_under_the_controller(rig, recorder, node_ids, log, 0.5)
     return {"rig_ready": ready, "controller_reached_running": running, "controller_exit": rt.returncode,
             "controller_output": rt_out}
 
