@@ -1,6 +1,6 @@
 // The parts the controller node is composed of, each on its own:
-// DeviceStartup (can/device_startup.hpp), DeviceSupervision, ValveStateWalk
-// and SafeStateSupervision, against frames written here.
+// DeviceStartup (can/device_startup.hpp), DeviceSupervision, ValveStateWalk,
+// SafeStateSupervision and FaultLatch, against frames written here.
 #include <doctest/doctest.h>
 
 #include <cstdint>
@@ -11,6 +11,7 @@
 #include "ehservo/can/device_configuration.hpp"
 #include "ehservo/can/device_startup.hpp"
 #include "ehservo/can/device_supervision.hpp"
+#include "ehservo/can/node_faults.hpp"
 #include "ehservo/can/safe_state_supervision.hpp"
 #include "ehservo/can/sdo_client.hpp"
 #include "ehservo/can/valve_state_walk.hpp"
@@ -300,4 +301,49 @@ TEST_CASE("SafeStateSupervision: the status word read by SDO after the first saf
   CHECK(s.on_sdo(a));
   CHECK(s.judge(0.003, 53) == SafeStateSupervision::Outcome::kConfirmed);
   CHECK(s.confirmed_state() == ValveState::kInit);
+}
+
+TEST_CASE("FaultLatch: each fault once, reported once by EMCY with its detail, the register of all latched") {
+  FaultLatch f;
+  CHECK(f.latch(kFaultStall, 11));
+  CHECK_FALSE(f.latch(kFaultStall, 99));  // latched already: the first detail stays
+  CHECK(f.latch(kFaultBusOff));
+  CHECK(f.mask() == (fault_bit(kFaultStall) | fault_bit(kFaultBusOff)));
+  CHECK(f.error_register() == (canopen::kErrorRegisterGeneric | canopen::kErrorRegisterCommunication));
+  CanFrame e;
+  REQUIRE(f.next_emcy(1, e));  // in bit order: bus-off first
+  CHECK(e.id == canopen::emcy_cob_id(1));
+  CHECK(canopen::get_u16(e, 0) == 0x8140);
+  REQUIRE(f.next_emcy(1, e));
+  CHECK(canopen::get_u16(e, 0) == 0x8110);
+  CHECK(e.data[3] == kFaultStall);
+  CHECK(canopen::get_u32(e, 4) == 11);
+  CHECK_FALSE(f.next_emcy(1, e));
+}
+
+TEST_CASE("FaultLatch: a reset waits for every EMCY it clears, keeps what latched since, then sends 0x0000") {
+  FaultLatch f;
+  f.latch(kFaultCommandNotFinite);
+  CHECK_FALSE(f.request_reset());  // its EMCY not sent yet: deferred
+  CHECK(f.any());
+  CHECK_FALSE(f.deferred_reset_done());
+  CanFrame e;
+  REQUIRE(f.next_emcy(1, e));
+  CHECK(f.deferred_reset_done());  // reported: cleared
+  CHECK_FALSE(f.any());
+  REQUIRE(f.next_emcy(1, e));
+  CHECK(canopen::get_u16(e, 0) == canopen::kEmcyErrorReset);
+  CHECK(e.data[2] == 0);
+  CHECK_FALSE(f.next_emcy(1, e));
+
+  f.latch(kFaultStall);
+  CHECK_FALSE(f.request_reset());
+  f.latch(kFaultBusOff);   // latched after the request: it stays
+  f.latch(kFaultStall);    // and one seen again since the request stays too
+  while (f.next_emcy(1, e)) {
+  }
+  CHECK_FALSE(f.deferred_reset_done());
+  CHECK(f.mask() == (fault_bit(kFaultStall) | fault_bit(kFaultBusOff)));
+  CHECK(f.request_reset());  // everything reported: at once
+  CHECK_FALSE(f.any());
 }

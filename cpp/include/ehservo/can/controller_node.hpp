@@ -247,7 +247,7 @@ class ControllerNode {
       case NodePhase::kRunning: command = run_step(t); break;
       default: break;
     }
-    if ((faults_ || stopping_) && phase_ != NodePhase::kSafe && phase_ != NodePhase::kEscalated) enter_safe();
+    if ((faults_.any() || stopping_) && phase_ != NodePhase::kSafe && phase_ != NodePhase::kEscalated) enter_safe();
     if (phase_ == NodePhase::kSafe) {
       command = ValveCommand{};
       if (valve_safe_.judge(t, counters_.syncs) == SafeStateSupervision::Outcome::kEscalate) escalate();
@@ -265,7 +265,7 @@ class ControllerNode {
       nmt_state_ = canopen::NmtState::kOperational;
     }
     send_valve(out, command);  // first of the tick's own frames: the safe state, whatever else is due
-    if (phase_ == NodePhase::kConfiguring && !faults_) {
+    if (phase_ == NodePhase::kConfiguring && !faults_.any()) {
       for (int d = 0; d < kNodeDeviceCount; ++d) {
         if (out.size() + reserved() >= kNodeFramesCapacity) break;
         FrameList<1> request;
@@ -288,11 +288,7 @@ class ControllerNode {
       last_heartbeat_sent_ = t;
     }
     report_faults(out);  // after the safe state and SYNC, which always have room
-    if (reset_requested_ && !(unreported_ & reset_mask_)) {  // every fault it clears was reported
-      reset_requested_ = false;
-      faults_ &= ~reset_mask_;  // a fault latched since the request stays latched
-      if (!faults_) reset(t);
-    }
+    if (faults_.deferred_reset_done()) reset(t);
   }
 
   // A frame the transport could not send (the loop calls this): latched at
@@ -332,24 +328,14 @@ class ControllerNode {
   // for; one latched since stays.
   void reset_faults(Scalar t) noexcept {
     if (phase_ != NodePhase::kSafe || stopping_) return;
-    if (unreported_) {
-      reset_requested_ = true;
-      reset_mask_ = faults_;
-      return;
-    }
-    reset(t);
+    if (faults_.request_reset()) reset(t);
   }
 
   NodePhase phase() const noexcept { return phase_; }
-  NodeFaultMask faults() const noexcept { return faults_; }
+  NodeFaultMask faults() const noexcept { return faults_.mask(); }
   canopen::NmtState nmt_state() const noexcept { return nmt_state_; }
   // Object 0x1001: the error register bits of every latched fault.
-  std::uint8_t error_register() const noexcept {
-    std::uint8_t r = 0;
-    for (int i = 0; i < kNodeFaultCount; ++i)
-      if (faults_ & fault_bit(i)) r |= kNodeFaults[i].error_register;
-    return r;
-  }
+  std::uint8_t error_register() const noexcept { return faults_.error_register(); }
   const NodeCounters& counters() const noexcept { return counters_; }
   const NodeSample& sample() const noexcept { return sample_; }
   const CanMap& can_map() const noexcept { return map_; }
@@ -375,10 +361,9 @@ class ControllerNode {
   }
   std::uint8_t own_id() const noexcept { return static_cast<std::uint8_t>(map_.bus.controller_node_id); }
 
+  // The faults cleared (FaultLatch): the start-up again.
   void reset(Scalar t) noexcept {
     ++counters_.resets;
-    faults_ = 0;
-    error_reset_pending_ = true;
     begin(t, /*forget_heard=*/true);
   }
 
@@ -417,11 +402,8 @@ class ControllerNode {
   bool stalled(Scalar t) noexcept {
     const Scalar gap = t - last_tick_, period = map_.bus.sync_period_s;
     if (!ticked_ || !(gap > stall_limit_)) return false;
-    if (!(faults_ & fault_bit(kFaultStall))) {
-      const Scalar late = std::floor(gap / period + 0.5);
-      detail_[kFaultStall] = late < 4e9 ? static_cast<std::uint32_t>(late) : 0xFFFFFFFFu;
-    }
-    latch(kFaultStall);
+    const Scalar late = std::floor(gap / period + 0.5);
+    latch(kFaultStall, late < 4e9 ? static_cast<std::uint32_t>(late) : 0xFFFFFFFFu);
     return true;
   }
 
@@ -468,9 +450,7 @@ class ControllerNode {
                                           : static_cast<std::uint16_t>(f.dlc == 1 ? 0xFF00u | f.data[0] : 0xFFFFu);
     if (f.dlc >= 2 && code == canopen::kEmcyErrorReset) return;  // the device's errors are gone: nothing to latch
     counters_.device_emcy_code[d] = code;
-    if (!(faults_ & fault_bit(kFaultDeviceEmcy + d)))
-      detail_[kFaultDeviceEmcy + d] = code | (static_cast<std::uint32_t>(node_ids_[d]) << 16);
-    latch(kFaultDeviceEmcy + d);
+    latch(kFaultDeviceEmcy + d, code | (static_cast<std::uint32_t>(node_ids_[d]) << 16));
   }
 
   // The valve's status word read in kSafe, else the configuration's transfer.
@@ -487,14 +467,8 @@ class ControllerNode {
     return true;
   }
 
-  void latch(int fault) noexcept {
-    const NodeFaultMask bit = fault_bit(fault);
-    if (faults_ & bit) {
-      reset_mask_ &= ~bit;  // seen again since a deferred reset was asked for: it stays latched
-      return;
-    }
-    faults_ |= bit;
-    unreported_ |= bit;
+  void latch(int fault, std::uint32_t detail = 0) noexcept {
+    if (!faults_.latch(fault, detail)) return;
     ++counters_.faults;
     ++counters_.fault_counts[fault];
   }
@@ -532,9 +506,7 @@ class ControllerNode {
 
   void refuse(int d) noexcept {
     const ConfigStep& st = startup_[d].failure().step;
-    if (!(faults_ & fault_bit(kFaultConfiguration + d)))
-      detail_[kFaultConfiguration + d] = static_cast<std::uint32_t>(st.index) << 8 | st.sub;
-    latch(kFaultConfiguration + d);
+    latch(kFaultConfiguration + d, static_cast<std::uint32_t>(st.index) << 8 | st.sub);
   }
 
   // Step 1: the valve commanded DISABLED until it confirms; then every
@@ -596,7 +568,7 @@ class ControllerNode {
     const SupervisionParams& s = map_.supervision;
     follow(!(std::abs(y_.position_m - r.x) <= s.position_following_band_m), t, position_off_since_,
            s.position_following_time_s, kFaultPositionFollowing);
-    const Scalar u = faults_ ? 0 : controller_.update(tr, r, y_);
+    const Scalar u = faults_.any() ? 0 : controller_.update(tr, r, y_);
     sample_.t_run = tr;
     sample_.reference = r;
     sample_.measurement = y_;
@@ -619,9 +591,7 @@ class ControllerNode {
   }
 
   void escalate() noexcept {
-    if (!(faults_ & fault_bit(kFaultSafeStateNotConfirmed)))
-      detail_[kFaultSafeStateNotConfirmed] = static_cast<std::uint32_t>(counters_.syncs - valve_safe_.first_safe_sync());
-    latch(kFaultSafeStateNotConfirmed);
+    latch(kFaultSafeStateNotConfirmed, static_cast<std::uint32_t>(counters_.syncs - valve_safe_.first_safe_sync()));
     phase_ = NodePhase::kEscalated;
   }
 
@@ -646,16 +616,9 @@ class ControllerNode {
   // EMCYs: the error reset after reset_faults(), then one per latched fault,
   // as many as the tick still has room for.
   void report_faults(NodeFrames& out) noexcept {
-    if (error_reset_pending_ && out.size() < kNodeFramesCapacity) {
-      error_reset_pending_ = false;
-      send(out, canopen::emcy(own_id(), canopen::kEmcyErrorReset, 0, 0, 0));
-      ++counters_.emcy_sent;
-    }
-    for (int i = 0; i < kNodeFaultCount && unreported_ && out.size() < kNodeFramesCapacity; ++i) {
-      if (!(unreported_ & fault_bit(i))) continue;
-      unreported_ &= ~fault_bit(i);
-      send(out, canopen::emcy(own_id(), kNodeFaults[i].emcy_code, error_register(), static_cast<std::uint8_t>(i),
-                              detail_[i]));
+    CanFrame f;
+    while (out.size() < kNodeFramesCapacity && faults_.next_emcy(own_id(), f)) {
+      send(out, f);
       ++counters_.emcy_sent;
     }
   }
@@ -725,13 +688,8 @@ class ControllerNode {
   bool started_ = false;
   bool booted_ = false;  // the boot-up message went out since start()
   bool ticked_ = false;
-  bool error_reset_pending_ = false;
-  bool stopping_ = false;         // stop(): the safe state until the end
-  bool reset_requested_ = false;  // reset_faults() waits for an EMCY still to be sent
-  NodeFaultMask reset_mask_ = 0;  // the faults it clears
-  NodeFaultMask faults_ = 0;
-  NodeFaultMask unreported_ = 0;  // latched, EMCY not yet sent
-  std::uint32_t detail_[kNodeFaultCount] = {};  // the EMCY's detail of each fault
+  bool stopping_ = false;  // stop(): the safe state until the end
+  FaultLatch faults_;
   int read_errors_in_a_row_ = 0;
   Scalar stall_limit_ = 0;  // a gap between ticks longer than this is a stall: stale_sync_periods + 0.5 periods
   Scalar last_tick_ = 0;

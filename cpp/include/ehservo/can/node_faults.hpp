@@ -1,10 +1,12 @@
 // The controller node's faults: the rig's devices in the order of every
-// per-device fault, each fault's bit in the latched mask, and the CiA 301
-// EMCY it is reported with (error code, error register bits). Plain data.
+// per-device fault, each fault's bit in the latched mask, the CiA 301 EMCY
+// it is reported with (error code, error register bits), and FaultLatch,
+// which holds them from the tick each is seen until a person resets them.
 #pragma once
 
 #include <cstdint>
 
+#include "ehservo/can/can_frame.hpp"
 #include "ehservo/can/canopen.hpp"
 
 namespace ehservo {
@@ -96,6 +98,92 @@ inline constexpr NodeFaultInfo kNodeFaults[kNodeFaultCount] = {
     {"configuration_p1", 0xFF06, detail::kRegVendor},
     {"configuration_p2", 0xFF06, detail::kRegVendor},
     {"safe_state_not_confirmed", 0xFF07, detail::kRegProfile},  // manufacturer: the valve disobeyed, escalated
+};
+
+// The latched faults. Each latches once, with the detail its EMCY carries
+// (kept from the first time), and stays latched until a reset; each is
+// reported once by EMCY (its code, the error register of everything latched
+// when it goes out, its bit, its detail), after the reset's own EMCY 0x0000.
+// A reset asked for while a fault's EMCY is still to be sent waits for it,
+// so that no fault goes unreported, and clears only the faults latched when
+// it was asked for. Allocation-free, noexcept.
+class FaultLatch {
+ public:
+  // True if it was not latched already (the node counts it).
+  bool latch(int fault, std::uint32_t detail = 0) noexcept {
+    const NodeFaultMask bit = fault_bit(fault);
+    if (faults_ & bit) {
+      reset_mask_ &= ~bit;  // seen again since a deferred reset was asked for: it stays latched
+      return false;
+    }
+    faults_ |= bit;
+    unreported_ |= bit;
+    detail_[fault] = detail;
+    return true;
+  }
+  bool latched(int fault) const noexcept { return (faults_ & fault_bit(fault)) != 0; }
+  NodeFaultMask mask() const noexcept { return faults_; }
+  bool any() const noexcept { return faults_ != 0; }
+
+  // Object 0x1001: the error register bits of every latched fault.
+  std::uint8_t error_register() const noexcept {
+    std::uint8_t r = 0;
+    for (int i = 0; i < kNodeFaultCount; ++i)
+      if (faults_ & fault_bit(i)) r |= kNodeFaults[i].error_register;
+    return r;
+  }
+
+  // The next EMCY to send (false: none due): the error reset, then each
+  // latched fault not reported yet.
+  bool next_emcy(std::uint8_t own_id, CanFrame& f) noexcept {
+    if (error_reset_pending_) {
+      error_reset_pending_ = false;
+      f = canopen::emcy(own_id, canopen::kEmcyErrorReset, 0, 0, 0);
+      return true;
+    }
+    for (int i = 0; i < kNodeFaultCount && unreported_; ++i) {
+      if (!(unreported_ & fault_bit(i))) continue;
+      unreported_ &= ~fault_bit(i);
+      f = canopen::emcy(own_id, kNodeFaults[i].emcy_code, error_register(), static_cast<std::uint8_t>(i), detail_[i]);
+      return true;
+    }
+    return false;
+  }
+
+  // A reset asked for: true if every fault is cleared now; else it waits
+  // for the EMCYs still to be sent (deferred_reset_done()).
+  bool request_reset() noexcept {
+    if (unreported_) {
+      reset_requested_ = true;
+      reset_mask_ = faults_;
+      return false;
+    }
+    clear();
+    return true;
+  }
+  // At the end of a tick: true once a deferred reset has cleared every
+  // fault (one latched since it was asked for stays, and then it is false).
+  bool deferred_reset_done() noexcept {
+    if (!reset_requested_ || (unreported_ & reset_mask_)) return false;
+    reset_requested_ = false;
+    faults_ &= ~reset_mask_;
+    if (faults_) return false;
+    clear();
+    return true;
+  }
+
+ private:
+  void clear() noexcept {
+    faults_ = 0;
+    error_reset_pending_ = true;
+  }
+
+  NodeFaultMask faults_ = 0;
+  NodeFaultMask unreported_ = 0;  // latched, EMCY not yet sent
+  NodeFaultMask reset_mask_ = 0;  // what a deferred reset clears
+  bool reset_requested_ = false;
+  bool error_reset_pending_ = false;
+  std::uint32_t detail_[kNodeFaultCount] = {};
 };
 
 }  // namespace ehservo
