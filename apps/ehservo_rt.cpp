@@ -22,11 +22,12 @@
 // or the node escalates (NMT Stop to the valve, SYNC and heartbeat stopped).
 //
 // Exit status, the first that applies (kExit* below): 4 the valve did not
-// confirm its safe state (the node escalated): check the valve; 1 a run-time
-// error (the CAN interface, the telemetry file); 5 a fault latched during the
-// run, the valve confirmed safe; 0 otherwise. Before the loop: 2 usage or
-// configuration, 3 --require-rt without the privileges, 1 the CAN interface
-// or the telemetry file cannot be opened.
+// confirm its safe state (the node escalated): check the valve; 1 the
+// telemetry file could not be written; 5 a fault latched during the run (the
+// bus failing while running among them), the valve confirmed safe; 0
+// otherwise. Before the loop: 2 usage or configuration, 3 --require-rt
+// without the privileges, 1 the CAN interface or the telemetry file cannot
+// be opened.
 #include <algorithm>
 #include <atomic>
 #include <csignal>
@@ -55,6 +56,8 @@
 #include <atomic>
 #include <new>
 namespace {
+
+constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
 thread_local bool g_counting = false;  // the loop's thread only, not the telemetry writer
 std::atomic<unsigned long long> g_allocations{0};
 }  // namespace
@@ -68,6 +71,8 @@ void operator delete(void* p, std::size_t) noexcept { std::free(p); }
 #endif
 
 namespace {
+
+constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
 
 // Set by the stop signals' handler, read by the loop: a lock-free atomic is
 // what a handler may store to (a volatile sig_atomic_t is not for threads).
@@ -84,7 +89,6 @@ sigset_t stop_signals() {
   return set;
 }
 
-constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
 // Exit status, by priority at the end of a run (the header's comment).
 constexpr int kExitRuntimeError = 1;
 constexpr int kExitUsage = 2;
@@ -170,6 +174,57 @@ void print_latency(const ehservo::LatencyHistogram& h, const ehservo::PeriodicCl
               static_cast<unsigned long long>(h.count()), period_us, h.quantile_us(0.5), h.quantile_us(0.99),
               h.quantile_us(0.999), h.max_us(), static_cast<unsigned long long>(clock.overruns()),
               static_cast<unsigned long long>(clock.skipped_periods()));
+}
+
+// One period of the node on the bus: every pending frame read (at most
+// kMaxReadsPerPeriod: a babbling node cannot hold the loop; what is left
+// waits for the next period, and shows as stale data if it persists), then
+// the tick at the time `now()` gives after the reads (a thread preempted
+// since its wake-up ticks at the time it is, so the node sees the stall in
+// this tick), then its frames written. A failed read or write is the node's
+// to latch. wait_for_room_ns > 0: a frame the queue refuses waits for room
+// (POLLOUT) that long (at shutdown, where every frame must go out).
+struct BusStats {
+  std::uint64_t bus_errors = 0, tx_busy = 0, read_limit_hits = 0;
+};
+
+template <class Node, class Now>
+void node_period(Node& node, ehservo::SocketCanTransport& bus, ehservo::Scalar t, Now now, ehservo::NodeFrames& out,
+                 BusStats& stats, std::int64_t wait_for_room_ns) {
+  using namespace ehservo;
+  CanFrame f;
+  TransportStatus st = TransportStatus::kEmpty;
+  int reads = 0;
+  while (reads < kMaxReadsPerPeriod && (st = bus.read(f)) == TransportStatus::kOk) {
+    node.receive(f, t);
+    ++reads;
+  }
+  stats.read_limit_hits += reads == kMaxReadsPerPeriod;
+  if (st == TransportStatus::kError) {
+    ++stats.bus_errors;
+    node.read_failed();  // read_error_limit of them in a row latch a fault
+  }
+  out.clear();
+  node.tick(now(), out);
+  for (const CanFrame& frame : out) {
+    TransportStatus w = bus.write(frame);
+    const std::int64_t deadline = monotonic_ns() + wait_for_room_ns;
+    while (w == TransportStatus::kBusy && monotonic_ns() < deadline) {
+      // POLLOUT follows the socket's send buffer, ENOBUFS the interface's
+      // queue: poll may return at once with the queue still full, so each
+      // retry also sleeps a quarter of the wait (never a busy loop at SCHED_FIFO).
+      const std::int64_t left_ns = deadline - monotonic_ns();
+      bus.wait_writable(static_cast<int>(left_ns / 1000000));
+      const std::int64_t pause = std::min(left_ns, wait_for_room_ns / 4);
+      const timespec ts{static_cast<time_t>(pause / 1000000000LL), static_cast<long>(pause % 1000000000LL)};
+      clock_nanosleep(CLOCK_MONOTONIC, 0, &ts, nullptr);
+      w = bus.write(frame);
+    }
+    if (w == TransportStatus::kOk) continue;
+    stats.tx_busy += w == TransportStatus::kBusy;
+    stats.bus_errors += w == TransportStatus::kError;
+    node.write_failed();  // a lost valve command is a fault, not a statistic
+  }
 }
 
 // The rig file loaded and validated, or every problem on stderr.
@@ -285,7 +340,7 @@ int main(int argc, char** argv) {
   g_counting = true;
 #endif
   PeriodicClock clock(period_ns);
-  std::uint64_t bus_errors = 0, tx_busy = 0, read_limit_hits = 0;
+  BusStats stats;
   std::size_t k = 0;
   NodeFrames out;
   for (; k < periods && !g_stop.load(std::memory_order_relaxed) && !(node && node->escalated()); ++k) {
@@ -297,33 +352,8 @@ int main(int argc, char** argv) {
     row.t = t;
     row.latency_us = static_cast<double>(late) / 1000.0;
     if (node) {
-      // A bounded read: a babbling node cannot hold the loop; what is left
-      // waits for the next period (and shows as stale data if it persists).
-      CanFrame f;
-      TransportStatus st = TransportStatus::kEmpty;
-      int reads = 0;
-      while (reads < kMaxReadsPerPeriod && (st = bus->read(f)) == TransportStatus::kOk) {
-        node->receive(f, t);
-        ++reads;
-      }
-      read_limit_hits += reads == kMaxReadsPerPeriod;
-      if (st == TransportStatus::kError) {
-        ++bus_errors;
-        node->read_failed();  // read_error_limit of them in a row latch a fault
-      }
-      // The clock again: a thread preempted since its wake-up ticks at the
-      // time it really is, so the node sees the stall in this tick.
-      const Scalar t_tick = static_cast<Scalar>(clock.catch_up() - 1) * period_s;
-      row.t = t_tick;
-      out.clear();
-      node->tick(t_tick, out);
-      for (const CanFrame& frame : out) {
-        const TransportStatus w = bus->write(frame);
-        if (w == TransportStatus::kOk) continue;
-        tx_busy += w == TransportStatus::kBusy;
-        bus_errors += w == TransportStatus::kError;
-        node->write_failed();  // a lost valve command is a fault, not a statistic
-      }
+      node_period(*node, *bus, t, [&] { return row.t = static_cast<Scalar>(clock.catch_up() - 1) * period_s; }, out,
+                  stats, 0);
       const NodeSample& s = node->sample();
       const ControllerDiagnostics& d = node->diagnostics();
       row.t_run = s.t_run;
@@ -388,25 +418,7 @@ int main(int argc, char** argv) {
          ++i) {
       clock.wait();
       const Scalar t = static_cast<Scalar>(clock.elapsed_periods() - 1) * period_s;
-      CanFrame f;
-      for (int reads = 0; reads < kMaxReadsPerPeriod && bus->read(f) == TransportStatus::kOk; ++reads)
-        node->receive(f, t);
-      out.clear();
-      node->tick(t, out);
-      for (const CanFrame& frame : out) {
-        const std::int64_t deadline = monotonic_ns() + period_ns;
-        while (bus->write(frame) == TransportStatus::kBusy) {
-          const std::int64_t left_ns = deadline - monotonic_ns();
-          if (left_ns <= 0) break;
-          // POLLOUT follows the socket's send buffer, ENOBUFS the interface's
-          // queue: poll may return at once with the queue still full, so each
-          // retry also sleeps a quarter period (never a busy loop at SCHED_FIFO).
-          bus->wait_writable(static_cast<int>(left_ns / 1000000));
-          const std::int64_t pause = std::min(left_ns, period_ns / 4);
-          const timespec ts{static_cast<time_t>(pause / 1000000000LL), static_cast<long>(pause % 1000000000LL)};
-          clock_nanosleep(CLOCK_MONOTONIC, 0, &ts, nullptr);
-        }
-      }
+      node_period(*node, *bus, t, [t] { return t; }, out, stats, period_ns);
     }
     confirmed = node->safe_confirmed();
   }
@@ -431,9 +443,9 @@ int main(int argc, char** argv) {
     std::printf("node: phase %s; received %llu, sent %llu, dropped %llu, tx busy %llu, read limit hit %llu, "
                 "malformed %llu, unknown %llu, error frames %llu (bus errors %llu), discarded %llu, device EMCY "
                 "%llu, transport errors %llu, EMCY %llu, faults %llu\n",
-                name(node->phase()), ull(c.received), ull(c.sent), ull(c.dropped), ull(tx_busy),
-                ull(read_limit_hits), ull(c.malformed), ull(c.unknown), ull(c.error_frames), ull(c.bus_errors),
-                ull(c.discarded), ull(c.device_emcy), ull(bus_errors), ull(c.emcy_sent), ull(c.faults));
+                name(node->phase()), ull(c.received), ull(c.sent), ull(c.dropped), ull(stats.tx_busy),
+                ull(stats.read_limit_hits), ull(c.malformed), ull(c.unknown), ull(c.error_frames), ull(c.bus_errors),
+                ull(c.discarded), ull(c.device_emcy), ull(stats.bus_errors), ull(c.emcy_sent), ull(c.faults));
     for (int i = 0; i < kNodeFaultCount; ++i) {
       if (!(node->faults() & fault_bit(i))) continue;
       std::printf("fault latched: %s (EMCY 0x%04X)", kNodeFaults[i].name, kNodeFaults[i].emcy_code);

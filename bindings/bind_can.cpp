@@ -65,7 +65,8 @@ void bind_can(py::module_& m) {
                              "The controller as a CANopen NMT master and SYNC producer (can/controller_node.hpp).")
       .def(py::init(&make_controller_node), py::arg("rig"))
       .def("start", &ControllerNode::start, py::arg("t_s"),
-           "Arms every timer at t_s and begins from boot-up; latched faults stay latched.")
+           "Arms every timer at t_s and begins from boot-up, once (a later start does nothing); latched faults stay "
+           "latched.")
       .def("receive", &ControllerNode::receive, py::arg("frame"), py::arg("t_s"), "Consumes one received frame.")
       .def(
           "tick",
@@ -76,9 +77,10 @@ void bind_can(py::module_& m) {
           },
           py::arg("t_s"), "One SYNC period: returns the frames to send, in order.")
       .def("reset_faults", &ControllerNode::reset_faults, py::arg("t_s"),
-           "Explicit reset of latched faults (in the safe phase only, never after stop() or an escalation): the next "
-           "tick sends the error-reset EMCY and starts over from the start-up (the valve confirmed DISABLED, every "
-           "device reset and configured again).")
+           "Explicit reset of latched faults, by a person: only in the safe phase with the valve's safe state "
+           "confirmed, never after stop() or an escalation; returns whether it was taken. The next tick sends the "
+           "error-reset EMCY and starts over from the start-up (the valve confirmed DISABLED, every device reset and "
+           "configured again).")
       .def("stop", &ControllerNode::stop,
            "The process is ending: from the next tick the node is safe; safe_confirmed tells once the valve reports "
            "its power stage off in answer, escalated that it did not within supervision.safe_state_periods.")

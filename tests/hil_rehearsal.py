@@ -19,6 +19,8 @@ the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
 5. unconfirmed_with_a_failing_log: the rig killed under a controller whose telemetry
    file cannot be renamed at the end: the unconfirmed valve (exit 4) outranks the
    telemetry error (exit 1).
+6. fault_then_stop: a fault latched while running (the rig reports a NaN pressure),
+   the valve confirmed safe, then SIGTERM: exit 5.
 
 Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
 """
@@ -87,10 +89,12 @@ def setpoint(data: bytes) -> int:
     return int.from_bytes(data[2:4], "little", signed=True)
 
 
-def start_rig(rig: Path, log: Path | None = None) -> subprocess.Popen:
+def start_rig(rig: Path, log: Path | None = None, faults: tuple[str, ...] = ()) -> subprocess.Popen:
     args = [EHSERVO, "rig", "--config", str(rig), "--can", "vcan0", "--interface", "socketcan"]
     if log:
         args += ["--log", str(log)]
+    for spec in faults:
+        args += ["--fault", spec]
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -322,6 +326,28 @@ def unconfirmed_with_a_failing_log(rig: Path, results: Path, node_ids) -> dict:
             "controller_output": rt_out}
 
 
+def fault_then_stop(rig: Path, results: Path, node_ids) -> dict:
+    """A NaN pressure from rig time 6 s (the controller runs by then), then SIGTERM once it is safe."""
+    recorder = BusRecorder(results / "bus_fault_then_stop.asc")
+    rig_proc = start_rig(rig, faults=("implausible:pressure_p1=nan@6.0",))
+    try:
+        ready, rt, running = start_running_controller(recorder, rig, node_ids, results / "telemetry_fault.csv")
+        started = time.time()
+        safe = recorder.wait_for(lambda f: f[0] > started and f[1] == VALVE_RPDO
+                                 and control_word(f[2]) == SAFE_CONTROL_WORD, 60)
+        time.sleep(1.0)  # its confirmation, by TPDO
+        rt.send_signal(signal.SIGTERM)
+        rt_out, _ = rt.communicate(timeout=60)
+        rig_proc.send_signal(signal.SIGINT)
+        rig_proc.communicate(timeout=60)
+    finally:
+        if rig_proc.poll() is None:
+            rig_proc.kill()
+        recorder.close()
+    return {"rig_ready": ready, "controller_reached_running": running, "safe_rpdo_seen": safe,
+            "controller_exit": rt.returncode, "controller_output": rt_out}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rig", type=Path, required=True)
@@ -342,6 +368,7 @@ def main() -> int:
         "restart_controller": restart_controller(args.rig, args.results, node_ids, min(args.track_s, 2.0),
                                                  can_map["bus"]["controller_node_id"]),
         "unconfirmed_with_a_failing_log": unconfirmed_with_a_failing_log(args.rig, args.results, node_ids),
+        "fault_then_stop": fault_then_stop(args.rig, args.results, node_ids),
         "wall_s": time.monotonic() - started,
         "in_vm": os.environ.get("VCAN_VM") == "1",
     }

@@ -15,6 +15,7 @@ delivers them); can_loop hands them to the node as CanFrame(id=0x040 or 0x080, e
 
 from __future__ import annotations
 
+import itertools
 import re
 
 import numpy as np
@@ -40,7 +41,8 @@ EMCY_CLASS = {"heartbeat": (0x8130, 0x11), "stale": (0x8250, 0x11), "not_operati
               "valve_not_active": (0xFF02, 0x21), "error_passive": (0x8120, 0x11), "bus_off": (0x8140, 0x11),
               "enable_timeout": (0xFF03, 0x81), "transport": (0x8110, 0x11), "command_not_finite": (0x6100, 0x01),
               "stall": (0x8110, 0x11), "spool_following": (0xFF04, 0x21), "position_following": (0xFF05, 0x81),
-              "configuration": (0xFF06, 0x81), "safe_state_not_confirmed": (0xFF07, 0x21)}
+              "configuration": (0xFF06, 0x81), "safe_state_not_confirmed": (0xFF07, 0x21),
+              "valve_uncommanded": (0xFF02, 0x21)}
 DEVICE_OF = {"valve": "valve", "position": "position_sensor", "p1": "pressure_p1", "p2": "pressure_p2"}
 # A run without faults: the valve confirmed DISABLED (step 1 of controller_node.hpp's start-up), the devices
 # released to be configured at CONFIGURING_FROM, running from RUNNING_FROM after the valve's walk.
@@ -552,6 +554,18 @@ def test_a_master_killed_and_restarted_inside_the_consumer_time_takes_the_valve_
     # configured again in PRE-OPERATIONAL (every SDO request lies between its boot-up and its NMT start)
     assert sorted(d for _, d, command in rig.nmt_resets if command == 0x82) == sorted(DEVICE_OF.values())
     assert result["nodes"][-1].counters["nmt_resets"] == 4
+    restart_s = a * H  # B's first SYNC, in rig time
+    for device in DEVICE_OF.values():
+        node_id = MAP[device]["node_id"]
+        beats = [(t, state) for t, state in rig.heartbeats[device] if t >= restart_s]
+        booted = next(t for t, state in beats if state == 0x00)
+        started = next(t for t, state in beats if state == 0x05 and t > booted)
+        requests = [(t, d[:4]) for t, cob, d in rig.sdo_requests if cob == 0x600 + node_id and t >= restart_s]
+        status_read = bytes([0x40, 0x41, 0x60, 0x00])  # before the reset: the valve's status word, read alone
+        before = len(requests) - len(list(itertools.dropwhile(lambda r: r[1] == status_read, requests)))
+        assert before == 0 or device == "valve", device
+        # then its configuration, PRE-OPERATIONAL: from its boot-up (rig time stands between SYNCs) to its start
+        assert requests[before:] and all(booted <= t < started for t, _ in requests[before:]), device
     assert np.abs(result["e"][active + periods(0.1):]).max() < 0.5e-3  # tracking again
 
 
@@ -680,3 +694,25 @@ def test_a_device_rebooting_again_and_again_cannot_hold_the_start_up_past_the_en
     assert first_configured < periods(0.3) and k == first_configured + periods(MAP["bus"]["enable_timeout_s"]) + 1
     assert result["counters"]["nmt_starts"] == 4 + 6  # the reboots at 0.3 … 1.8 s, before the timeout, started again
 
+
+
+def test_a_restarted_master_escalates_a_valve_left_active_and_pre_operational_without_configuring_anything(tmp_path):
+    # The review's case: a valve that sends no TPDO (PRE-OPERATIONAL, consuming no RPDO) was taken for safe and
+    # reset, its watchdog back to off, while it held a setpoint. Here a rig whose valve goes PRE-OPERATIONAL on its
+    # consumer's trip and has no reaction of its own (both as the rig file says): A killed, the valve still ACTIVE;
+    # B reads its status word by SDO, finds it ACTIVE and escalates after safe_state_periods, resetting nothing.
+    text = RIG.read_text().replace('scenario = "scenario.toml"', f'scenario = "{RIG.parent / "scenario.toml"}"')
+    text = text.replace('communication_error_behaviour = "no-change"', 'communication_error_behaviour = "pre-operational"')
+    rig_path = tmp_path / "rig.toml"
+    rig_path.write_text(text.replace("object_index = 0x2100", "object_index = 0"))
+    n = MAP["supervision"]["safe_state_periods"]
+    # (run until shortly after the escalation: later the devices' own consumers trip, and say so by EMCY)
+    result = run_in_process(rig_path, 1.3 + (n + 5) * H, eds_dir=RIG.parent, restarts=[(1.0, 1.3)])
+    rig, phase = result["rig"], result["phase"]
+    b = periods(1.3)
+    assert rig.nmt["valve"] != "OPERATIONAL" and rig.valve_state == "ACTIVE"
+    assert np.all(phase[b:b + n] == "startup") and np.all(phase[b + n:] == "escalated")
+    assert result["faults"] == ["safe_state_not_confirmed"]
+    assert result["nodes"][-1].counters["nmt_resets"] == 0
+    reads = [d for t, cob, d in rig.sdo_requests if cob == 0x600 + MAP["valve"]["node_id"] and t >= periods(1.0) * H]
+    assert reads and all(d[:4] == bytes([0x40, 0x41, 0x60, 0x00]) for d in reads)  # only its status word

@@ -267,9 +267,10 @@ def test_boot_up_then_the_valve_disabled_then_configuration_by_sdo_then_nmt_star
     assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]  # then the valve DISABLED, with this SYNC
     assert not any(0x600 < f.id < 0x680 or f.id == 0x000 for f in out)  # nothing configured before it is confirmed
     assert loop.node.nmt_state == 0x05  # it sends PDOs from its first tick on
-    out = loop.step()
-    assert not any(0x600 < f.id < 0x680 for f in out)
-    out = loop.step()  # the valve sent no TPDO (not OPERATIONAL): it consumes no setpoint either
+    out = loop.step()  # after the first SYNC: the valve's status word, read by SDO (it sends no TPDO)
+    assert [(f.id, f.data[:4]) for f in out if 0x600 < f.id < 0x680] == [(0x600 + NODES["valve"],
+                                                                          bytes([0x40, 0x41, 0x60, 0x00]))]
+    out = loop.step()  # its power stage off (PRE-OPERATIONAL, it consumes no setpoint either): confirmed
     assert {f.id - 0x600 for f in out if 0x600 < f.id < 0x680} == set(NODES.values())  # configuring each
     assert not any(f.id == 0x000 for f in out)  # each fresh from its boot-up: nothing to reset
     starts = []
@@ -357,12 +358,15 @@ def test_an_emcy_too_short_for_its_error_code_latches_all_the_same(dlc):
     assert loop.node.faults == ["device_emcy_p1"]
 
 
-def test_reset_sends_the_error_reset_emcy_with_the_next_tick():
+def test_reset_is_taken_once_the_valve_confirmed_and_sends_the_error_reset_emcy_with_the_next_tick():
     loop = Loop()
     loop.enable()
     loop.step(sensors(p1=float("nan")))
     assert loop.node.faults == ["implausible_p1"] and loop.node.error_register == 0x81
-    loop.node.reset_faults(loop.k * PERIOD)
+    assert not loop.node.reset_faults(loop.k * PERIOD)  # refused: the valve has not confirmed the safe state yet
+    while not loop.node.safe_confirmed:
+        loop.step()
+    assert loop.node.reset_faults(loop.k * PERIOD)
     assert loop.node.error_register == 0
     out = loop.step()
     assert [f.data for f in out if f.id == 0x080 + CONTROLLER] == [bytes(8)]  # 0x0000, register 0
@@ -390,7 +394,7 @@ def test_stop_sends_the_safe_state_until_the_valve_reports_disabled():
     out = loop.step([valve_status(ACTIVE)])
     assert loop.node.phase == "safe" and [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
     assert not loop.node.safe_confirmed  # the valve still says ACTIVE
-    loop.node.reset_faults(loop.k * PERIOD)  # no way back from a stop
+    assert not loop.node.reset_faults(loop.k * PERIOD)  # no way back from a stop
     # sampled at the SYNC the safe RPDO went out with: it may predate it, so it does not confirm
     out = loop.step()
     assert not loop.node.safe_confirmed

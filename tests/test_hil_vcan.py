@@ -152,3 +152,11 @@ def test_an_unconfirmed_valve_outranks_a_telemetry_error_in_the_exit_status(rehe
     assert "cannot write telemetry" in out and "rename failed" in out
     assert "did not report its safe state" in out and "Escalated" in out
     assert r["controller_exit"] == 4
+
+
+def test_a_fault_with_the_valve_confirmed_safe_exits_5(rehearsal):
+    r = rehearsal["fault_then_stop"]
+    assert r["rig_ready"] and r["controller_reached_running"] and r["safe_rpdo_seen"], r["controller_output"]
+    out = r["controller_output"]
+    assert "fault latched: implausible_p1" in out and "the valve reports its safe state" in out
+    assert r["controller_exit"] == 5

@@ -239,7 +239,7 @@ TEST_CASE("ValveStateWalk: a fault state is reset with a rising edge of R, and t
 
 TEST_CASE("SafeStateSupervision: confirmed by a TPDO answering the second SYNC, not the first") {
   SafeStateSupervision s;
-  s.begin(100, 10, false);
+  s.begin(100, 10, SafeStateSupervision::Mode::kSafe);
   s.on_status(ValveState::kDisabled, 101);  // answers SYNC 100, the safe RPDO's: may predate it
   CHECK(s.judge(0, 101) == SafeStateSupervision::Outcome::kWaiting);
   s.on_status(ValveState::kDisabled, 102);
@@ -253,7 +253,7 @@ TEST_CASE("SafeStateSupervision: confirmed by a TPDO answering the second SYNC, 
 
 TEST_CASE("SafeStateSupervision: not confirmed within the periods escalates at exactly that tick") {
   SafeStateSupervision s;
-  s.begin(100, 10, true);
+  s.begin(100, 10, SafeStateSupervision::Mode::kSafe);
   for (std::uint64_t k = 101; k < 110; ++k) {
     s.on_status(ValveState::kActive, k);
     CHECK(s.judge(0, k) == SafeStateSupervision::Outcome::kWaiting);
@@ -261,23 +261,49 @@ TEST_CASE("SafeStateSupervision: not confirmed within the periods escalates at e
   CHECK(s.judge(0, 110) == SafeStateSupervision::Outcome::kEscalate);
 }
 
-TEST_CASE("SafeStateSupervision: at start-up a valve that sends no TPDO is silent, one that does must confirm") {
+TEST_CASE("SafeStateSupervision: at start-up a valve silent to TPDO and SDO alike is silent once the read times out") {
+  using Outcome = SafeStateSupervision::Outcome;
   SafeStateSupervision quiet;
-  quiet.begin(0, 10, false);
-  CHECK(quiet.judge(0, 1) == SafeStateSupervision::Outcome::kWaiting);
-  CHECK(quiet.judge(0, 2) == SafeStateSupervision::Outcome::kSilent);
+  quiet.begin(0, 10, SafeStateSupervision::Mode::kStartup);
+  FrameList<1> out;
+  quiet.poll(0.001, 1, 16, 0.05, out);  // its status word asked for after SYNC 0
+  REQUIRE(out.size() == 1);
+  for (std::uint64_t k = 1; k < 50; ++k) CHECK(quiet.judge(k * 1e-3, k) == Outcome::kWaiting);  // past the periods too
+  CHECK(quiet.judge(0.0515, 51) == Outcome::kSilent);  // unanswered for the SDO timeout
+  // one that sent a TPDO (even one that may predate the safe RPDO) must confirm within the periods
   SafeStateSupervision talking;
-  talking.begin(0, 10, false);
+  talking.begin(0, 10, SafeStateSupervision::Mode::kStartup);
   talking.on_status(ValveState::kActive, 1);  // answers SYNC 0
-  CHECK(talking.judge(0, 2) == SafeStateSupervision::Outcome::kWaiting);
-  SafeStateSupervision read;  // in kSafe the node reads 0x6041 instead: silence is no answer
-  read.begin(0, 10, true);
-  CHECK(read.judge(0, 2) == SafeStateSupervision::Outcome::kWaiting);
+  CHECK(talking.judge(0.002, 2) == Outcome::kWaiting);
+  CHECK(talking.judge(0.010, 10) == Outcome::kEscalate);
+  // in kSafe silence is no answer: the periods apply from the start
+  SafeStateSupervision safe;
+  safe.begin(0, 10, SafeStateSupervision::Mode::kSafe);
+  CHECK(safe.judge(0.009, 9) == Outcome::kWaiting);
+  CHECK(safe.judge(0.010, 10) == Outcome::kEscalate);
+}
+
+TEST_CASE("SafeStateSupervision: at start-up a status word read with the power stage on starts the periods") {
+  SafeStateSupervision s;
+  s.begin(0, 10, SafeStateSupervision::Mode::kStartup);
+  FrameList<1> out;
+  s.poll(0.001, 1, 16, 0.1, out);
+  REQUIRE(out.size() == 1);
+  CanFrame a;
+  a.id = canopen::sdo_response_cob_id(16);
+  a.dlc = 8;
+  a.data[0] = 0x4B;
+  a.data[1] = 0x41;
+  a.data[2] = 0x60;
+  canopen::put_u16(a, 4, cia408::status_word(ValveState::kActive));  // PRE-OPERATIONAL, and ACTIVE
+  CHECK(s.on_sdo(a));
+  CHECK(s.judge(0.002, 2) == SafeStateSupervision::Outcome::kWaiting);
+  CHECK(s.judge(0.010, 10) == SafeStateSupervision::Outcome::kEscalate);
 }
 
 TEST_CASE("SafeStateSupervision: the status word read by SDO after the first safe SYNC confirms") {
   SafeStateSupervision s;
-  s.begin(50, 10, true);
+  s.begin(50, 10, SafeStateSupervision::Mode::kSafe);
   FrameList<1> out;
   s.poll(0.0, 50, 16, 0.1, out);
   CHECK(out.size() == 0);  // not before SYNC 50 has gone out

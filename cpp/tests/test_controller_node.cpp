@@ -40,14 +40,22 @@ struct Peers {
   testing::CanopenDevices sdo;
   cia408::ValveState valve = cia408::ValveState::kInit;
   bool valve_ignores_rpdo = false;
+  bool valve_reports_before_actuation = false;  // its TPDO at a SYNC: the state before that SYNC's RPDO
+  cia408::ValveState reported = cia408::ValveState::kInit;  // what its TPDO says
   bool abort_1017 = false;  // the position sensor refuses 0x1017
   int tick = 0;             // answers given so far
   int late = -1;            // this device is switched off until tick `switched_on` (then it boots)
   int switched_on = 0;
   int rebooting = -1;       // this device reboots every `reboot_every` ticks
   int reboot_every = 0;
+  int rebooting_too = -1;   // and this one too, `reboot_offset` ticks later each time
+  int reboot_offset = 0;
+  int self_starting = -1;   // this device goes OPERATIONAL by itself right after each boot-up
+  int pdo_writes_while_operational = 0;  // SDO writes of PDO parameters to a device that was OPERATIONAL
   int reboot_device = -1;   // this device reboots (power cycle) once, at tick `reboot_at`
   int reboot_at = -1;
+  int quiet_after_start = 0;  // the rebooted device sends its first TPDOs this many SYNCs after its NMT start
+  int started_at = -1;        // the tick the rebooted device was last started
 
   explicit Peers(const CanMap& m) : map(m), sdo(m) {}
 
@@ -68,6 +76,10 @@ struct Peers {
     bool boots[kNodeDeviceCount] = {};
     if (late >= 0 && tick == switched_on) boots[late] = true;
     if (rebooting >= 0 && reboot_every > 0 && tick % reboot_every == 0) boots[rebooting] = true;
+    if (rebooting_too >= 0 && reboot_every > 0 && tick % reboot_every == reboot_offset) boots[rebooting_too] = true;
+    if (self_starting >= 0 && !sdo.devices[self_starting].boot_up_due &&
+        sdo.devices[self_starting].state == canopen::NmtState::kPreOperational)
+      sdo.devices[self_starting].state = canopen::NmtState::kOperational;  // its boot-up went out last tick
     if (reboot_device >= 0 && tick == reboot_at) boots[reboot_device] = true;
     for (int d = 0; d < kNodeDeviceCount; ++d) {
       if (!boots[d]) continue;
@@ -78,6 +90,7 @@ struct Peers {
       if (d == kDeviceValve) valve = cia408::ValveState::kInit;
     }
     ++tick;
+    const cia408::ValveState before = valve;
     for (const CanFrame& f : out) {
       const int to = device_of(f);
       if (to >= 0 && off(to)) continue;  // nobody there to answer
@@ -95,15 +108,28 @@ struct Peers {
         in.push_back(testing::CanopenDevices::sdo_abort(position_id, f, 0x06090030));
         continue;
       }
+      const bool was_operational = reboot_device >= 0 && sdo.devices[reboot_device].operational();
+      for (int d = 0; d < kNodeDeviceCount; ++d) {
+        const std::uint16_t index = canopen::get_u16(f, 1);
+        if (f.id == canopen::sdo_request_cob_id(sdo.devices[d].id) && (f.data[0] & 0xE0) == 0x20 &&
+            index >= 0x1400 && index <= 0x1BFF && sdo.devices[d].operational())
+          ++pdo_writes_while_operational;
+      }
       sdo.take(f, in);
+      if (reboot_device >= 0 && !was_operational && sdo.devices[reboot_device].operational()) started_at = tick;
     }
     for (int d = 0; d < kNodeDeviceCount; ++d)
       if (!off(d)) in.push_back(sdo.devices[d].heartbeat());
+    sdo.devices[kDeviceValve].od[{cia408::kIndexStatusWord, 0}] = {cia408::status_word(valve), 2};  // by SDO too
+    reported = before;
     if (sync) {
-      if (sdo.devices[kDeviceValve].operational()) in.push_back(status());
-      if (sdo.devices[kDevicePosition].operational()) in.push_back(position());
-      if (sdo.devices[kDeviceP1].operational()) in.push_back(pressure(map.pressure_p1, p1));
-      if (sdo.devices[kDeviceP2].operational()) in.push_back(pressure(map.pressure_p2, p2));
+      auto sends = [&](int d) {
+        return sdo.devices[d].operational() && !(d == reboot_device && tick - started_at <= quiet_after_start);
+      };
+      if (sends(kDeviceValve)) in.push_back(status());
+      if (sends(kDevicePosition)) in.push_back(position());
+      if (sends(kDeviceP1)) in.push_back(pressure(map.pressure_p1, p1));
+      if (sends(kDeviceP2)) in.push_back(pressure(map.pressure_p2, p2));
     }
     return in;
   }
@@ -112,7 +138,7 @@ struct Peers {
     CanFrame f;
     f.id = static_cast<std::uint32_t>(map.valve.device.tpdo_cob_id);
     f.dlc = 4;
-    canopen::put_u16(f, 0, cia408::status_word(valve));
+    canopen::put_u16(f, 0, cia408::status_word(valve_reports_before_actuation ? reported : valve));
     return f;
   }
   static void put(CanFrame& f, const PdoSignal& s, double value) {
@@ -191,6 +217,64 @@ struct NanOnUpdate {
   }
   const ControllerDiagnostics& diagnostics() const noexcept { return diag; }
 };
+
+}  // namespace
+
+namespace {
+
+// One node against the peers, tick by tick, from tick `k` of the bus's clock on.
+template <class Node>
+struct Drive {
+  Node& node;
+  Peers& peers;
+  int k;
+  std::vector<CanFrame> in;
+  NodeFrames out;
+  std::vector<std::pair<int, std::uint16_t>> words;  // (tick, control word) of every valve RPDO sent
+  std::vector<std::pair<int, NodePhase>> phases;     // (tick, phase after it)
+
+  Drive(Node& n, Peers& p, int first_tick) : node(n), peers(p), k(first_tick) {}
+
+  double t() const { return k * peers.map.bus.sync_period_s; }
+  const NodeFrames& tick() {
+    for (const CanFrame& f : in) node.receive(f, t());
+    out.clear();
+    node.tick(t(), out);
+    if (const CanFrame* f = find(out, static_cast<std::uint32_t>(peers.map.valve.rpdo_cob_id)))
+      words.push_back({k, canopen::get_u16(*f, 0)});
+    phases.push_back({k, node.phase()});
+    in = peers.answer(out);
+    ++k;
+    return out;
+  }
+  template <class Pred>
+  int until(Pred done, int max_ticks = 2000) {
+    for (int i = 0; i < max_ticks && !done(); ++i) tick();
+    return k;
+  }
+  // Starts the node at this tick's time and ticks it until it runs (or is safe).
+  int start_until_running() {
+    node.start(t());
+    return until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; });
+  }
+};
+
+int index_of(const NodeFrames& out, std::uint32_t id) {
+  for (std::size_t i = 0; i < out.size(); ++i)
+    if (out[i].id == id) return static_cast<int>(i);
+  return -1;
+}
+
+// Every control word an enable sent before its first ACTIVE: DISABLED, then HOLD, in that order, first.
+bool walked_disabled_then_hold(const std::vector<std::pair<int, std::uint16_t>>& words) {
+  bool disabled = false, hold = false;
+  for (const auto& [k, w] : words) {
+    if ((w & 0x7) == cia408::kCommandActive) return disabled && hold;
+    if ((w & 0x7) == cia408::kCommandDisabled) disabled = true;
+    if (w == cia408::kCommandHold && disabled) hold = true;
+  }
+  return false;
+}
 
 }  // namespace
 
@@ -429,7 +513,6 @@ TEST_CASE("ControllerNode: a valve never started (its configuration refused) con
   const CanMap& map = rig.can;
   Peers peers(map);
   peers.sdo.devices[kDeviceValve].od[{0x1018, 1}] = {0x0000ABCD, 4};  // refused: the valve stays PRE-OPERATIONAL
-  peers.sdo.devices[kDeviceValve].od[{0x6041, 0}] = {cia408::status_word(cia408::ValveState::kInit), 2};
   ControllerNode<Pid> node = pid_node(rig);
   NodeFrames out;
   int k = step_until_running(node, peers, out);  // k − 1: the refusing tick, the first safe RPDO
@@ -460,30 +543,25 @@ TEST_CASE("ControllerNode: a reset while a fault's EMCY is still to be sent wait
   const CanMap& map = rig.can;
   ControllerNode<NanOnUpdate> node(map, rig.scenario.trajectory, NanOnUpdate{2, 0, {}});
   Peers peers(map);
-  NodeFrames out;
-  int k = step_until_running(node, peers, out);
-  const double h = map.bus.sync_period_s;
-  std::vector<CanFrame> in = peers.answer(out);
-  for (const CanFrame& f : in) node.receive(f, k * h);
-  out.clear();
-  node.tick(k * h, out);  // update 2: NaN, reported in this tick
+  Drive<ControllerNode<NanOnUpdate>> drive(node, peers, 0);
+  drive.start_until_running();  // update 1, then update 2: NaN, reported in its tick
+  drive.tick();
   REQUIRE(node.faults() == fault_bit(kFaultCommandNotFinite));
-  ++k;
+  CHECK_FALSE(node.reset_faults(drive.t()));  // refused: the valve has not confirmed the safe state yet
+  drive.until([&] { return node.safe_confirmed(); }, 20);
+  REQUIRE(node.safe_confirmed());
+  for (const CanFrame& f : drive.in) node.receive(f, drive.t());
+  drive.in.clear();
   node.write_failed();  // a second fault, latched between ticks
-  node.reset_faults(k * h);
+  CHECK(node.reset_faults(drive.t()));
   CHECK(node.faults() != 0);  // deferred: transport_write has not been reported
-  out.clear();
-  node.tick(k * h, out);
   const std::uint8_t id = static_cast<std::uint8_t>(map.bus.controller_node_id);
-  const CanFrame* emcy = find(out, canopen::emcy_cob_id(id));
+  const CanFrame* emcy = find(drive.tick(), canopen::emcy_cob_id(id));
   REQUIRE(emcy != nullptr);
   CHECK(canopen::get_u16(*emcy, 0) == 0x8110);  // its EMCY went out
   CHECK(node.faults() == 0);                    // then the reset
   CHECK(node.counters().resets == 1);
-  ++k;
-  out.clear();
-  node.tick(k * h, out);
-  emcy = find(out, canopen::emcy_cob_id(id));
+  emcy = find(drive.tick(), canopen::emcy_cob_id(id));
   REQUIRE(emcy != nullptr);
   CHECK(canopen::get_u16(*emcy, 0) == canopen::kEmcyErrorReset);
 }
@@ -493,71 +571,17 @@ TEST_CASE("ControllerNode: a reset forgets the configuration failure it clears")
   Peers peers(rig.can);
   peers.sdo.devices[kDeviceValve].od[{0x1018, 1}] = {0x0000ABCD, 4};
   ControllerNode<Pid> node = pid_node(rig);
-  NodeFrames out;
-  const int k = step_until_running(node, peers, out);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  drive.start_until_running();
   REQUIRE(node.configuration_failure(kDeviceValve).kind == ConfigFailure::kMismatch);
-  node.reset_faults(k * rig.can.bus.sync_period_s);
+  drive.until([&] { return node.safe_confirmed(); }, 20);  // the valve, PRE-OPERATIONAL: by its status word
+  CHECK(node.reset_faults(drive.t()));
   CHECK(node.faults() == 0);
   CHECK(node.configuration_failure(kDeviceValve).kind == ConfigFailure::kNone);
 }
 
 // -- restart, reboots, the safe state supervised ---------------------------------------------------------
 
-namespace {
-
-// One node against the peers, tick by tick, from tick `k` of the bus's clock on.
-template <class Node>
-struct Drive {
-  Node& node;
-  Peers& peers;
-  int k;
-  std::vector<CanFrame> in;
-  NodeFrames out;
-  std::vector<std::pair<int, std::uint16_t>> words;  // (tick, control word) of every valve RPDO sent
-
-  Drive(Node& n, Peers& p, int first_tick) : node(n), peers(p), k(first_tick) {}
-
-  double t() const { return k * peers.map.bus.sync_period_s; }
-  const NodeFrames& tick() {
-    for (const CanFrame& f : in) node.receive(f, t());
-    out.clear();
-    node.tick(t(), out);
-    if (const CanFrame* f = find(out, static_cast<std::uint32_t>(peers.map.valve.rpdo_cob_id)))
-      words.push_back({k, canopen::get_u16(*f, 0)});
-    in = peers.answer(out);
-    ++k;
-    return out;
-  }
-  template <class Pred>
-  int until(Pred done, int max_ticks = 2000) {
-    for (int i = 0; i < max_ticks && !done(); ++i) tick();
-    return k;
-  }
-  // Starts the node at this tick's time and ticks it until it runs (or is safe).
-  int start_until_running() {
-    node.start(t());
-    return until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; });
-  }
-};
-
-int index_of(const NodeFrames& out, std::uint32_t id) {
-  for (std::size_t i = 0; i < out.size(); ++i)
-    if (out[i].id == id) return static_cast<int>(i);
-  return -1;
-}
-
-// Every control word an enable sent before its first ACTIVE: DISABLED, then HOLD, in that order, first.
-bool walked_disabled_then_hold(const std::vector<std::pair<int, std::uint16_t>>& words) {
-  bool disabled = false, hold = false;
-  for (const auto& [k, w] : words) {
-    if ((w & 0x7) == cia408::kCommandActive) return disabled && hold;
-    if ((w & 0x7) == cia408::kCommandDisabled) disabled = true;
-    if (w == cia408::kCommandHold && disabled) hold = true;
-  }
-  return false;
-}
-
-}  // namespace
 
 TEST_CASE("ControllerNode: restarted while the dead master left the valve ACTIVE, the first tick commands it DISABLED") {
   // The issue as measured: node B's boot-up and heartbeats fed the valve's consumer, B sent no RPDO while it
@@ -604,10 +628,13 @@ TEST_CASE("ControllerNode: restarted while the dead master left the valve ACTIVE
   CHECK(walked_disabled_then_hold(db.words));
   CHECK(b.counters().nmt_resets == kNodeDeviceCount);
   CHECK(b.counters().nmt_starts == kNodeDeviceCount);
-  for (const auto& [k, w] : db.words) {
-    if (w == cia408::kCommandActive) break;
-    CHECK(w != cia408::kCommandActive);
-  }
+  // nothing above DISABLED until every device is configured again (B enabling)
+  int enabling = -1;
+  for (const auto& [k, p] : db.phases)
+    if (p == NodePhase::kEnabling && enabling < 0) enabling = k;
+  REQUIRE(enabling > first);
+  for (const auto& [k, w] : db.words)
+    if (k <= enabling) CHECK(w == cia408::kCommandDisabled);
 }
 
 TEST_CASE("ControllerNode: a device rebooting while enabling is configured again, and the node runs on fresh data") {
@@ -625,8 +652,11 @@ TEST_CASE("ControllerNode: a device rebooting while enabling is configured again
     REQUIRE(node.phase() == NodePhase::kEnabling);
     peers.reboot_device = d;
     peers.reboot_at = peers.tick;
+    peers.quiet_after_start = 20;  // started again, it sends its first TPDO 20 SYNCs later
     drive.tick();  // the device boots (its boot-up reaches the node at the next tick)
-    peers.x = 0.004;  // the piston moves on meanwhile
+    peers.x = 0.004;  // the piston and the pressures move on meanwhile
+    peers.p1 = 3.0e6;
+    peers.p2 = 5.0e6;
     drive.tick();
     CHECK(node.phase() == NodePhase::kConfiguring);
     const std::size_t from = drive.words.size();
@@ -635,7 +665,10 @@ TEST_CASE("ControllerNode: a device rebooting while enabling is configured again
     CHECK(node.faults() == 0);
     for (std::size_t i = from; i + 1 < drive.words.size(); ++i)  // reconfiguring, then enabling: at most HOLD
       CHECK((drive.words[i].second & 0x7) != cia408::kCommandActive);
-    CHECK(node.sample().measurement.position_m == doctest::Approx(0.004).epsilon(1e-6));  // not the old 1 mm
+    const Measurement& y = node.sample().measurement;  // the first running tick's: none of the old values
+    CHECK(y.position_m == doctest::Approx(0.004).epsilon(1e-6));
+    CHECK(y.p1_pa == doctest::Approx(3.0e6));
+    CHECK(y.p2_pa == doctest::Approx(5.0e6));
     CHECK(node.counters().nmt_starts == kNodeDeviceCount + 1);
   }
 }
@@ -658,8 +691,7 @@ TEST_CASE("ControllerNode: a device rebooting while running latches not_operatio
     const CanFrame* rpdo = find(out, static_cast<std::uint32_t>(rig.can.valve.rpdo_cob_id));
     REQUIRE(rpdo != nullptr);
     CHECK(canopen::get_u16(*rpdo, 0) == cia408::kCommandDisabled);
-    // the valve answers DISABLED by TPDO; or, rebooted, PRE-OPERATIONAL with no TPDO, INIT by SDO
-    peers.sdo.devices[kDeviceValve].od[{0x6041, 0}] = {cia408::status_word(peers.valve), 2};
+    // the valve answers DISABLED by TPDO; or, rebooted, PRE-OPERATIONAL with no TPDO, INIT by SDO (0x6041)
     drive.until([&] { return node.safe_confirmed() || node.escalated(); }, 20);
     CHECK(node.safe_confirmed());
     CHECK(node.confirmed_state() == (d == kDeviceValve ? cia408::ValveState::kInit : cia408::ValveState::kDisabled));
@@ -818,20 +850,190 @@ TEST_CASE("ControllerNode: an EMCY of any length on a device's EMCY COB-ID latch
   }
 }
 
-TEST_CASE("ControllerNode: a valve reporting HOLD that no command of the node's asked for is never taken as ready") {
-  // A state a dead master left (the valve ignoring its RPDOs, silent while PRE-OPERATIONAL at the start-up):
-  // HOLD in answer to DISABLED is not obeying, so the walk never reaches its end; the enable timeout latches,
-  // and the valve, still HOLD, does not confirm the safe state either: escalated.
+TEST_CASE("ControllerNode: a valve PRE-OPERATIONAL with its power stage on is escalated at the start-up, unconfigured") {
+  // The review's case: a valve that sends no TPDO (PRE-OPERATIONAL: it consumes no RPDO either) was taken for
+  // safe, reset (its watchdog back to off) and configured while it held HOLD or ACTIVE. Its status word,
+  // read by SDO, says so: escalated at tick safe_state_periods, nothing reset, nothing configured.
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  for (const cia408::ValveState state : {cia408::ValveState::kHold, cia408::ValveState::kActive}) {
+    CAPTURE(cia408::name(state));
+    Peers peers(map);
+    peers.valve = state;
+    ControllerNode<Pid> node = pid_node(rig);
+    Drive<ControllerNode<Pid>> drive(node, peers, 0);
+    node.start(0.0);
+    drive.until([&] { return node.escalated(); }, 100);
+    CHECK(node.escalated());
+    CHECK(drive.k == map.supervision.safe_state_periods + 1);  // escalated in tick safe_state_periods
+    CHECK(node.counters().nmt_resets == 0);
+    CHECK(node.counters().sdo_transfers == 0);
+    CHECK(node.faults() == fault_bit(kFaultSafeStateNotConfirmed));
+  }
+}
+
+TEST_CASE("ControllerNode: a valve that powers itself up while the node enables latches valve_uncommanded at once") {
+  // The review's case: a valve going ACTIVE by itself after the start-up's confirmation stayed ACTIVE for
+  // the whole enable timeout (2 s), the node's heartbeat feeding its watchdog.
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  for (const cia408::ValveState state : {cia408::ValveState::kActive, cia408::ValveState::kHold}) {
+    CAPTURE(cia408::name(state));
+    Peers peers(map);
+    ControllerNode<Pid> node = pid_node(rig);
+    Drive<ControllerNode<Pid>> drive(node, peers, 0);
+    node.start(0.0);
+    drive.until([&] { return node.phase() == NodePhase::kEnabling; });
+    REQUIRE(drive.words.back().second == cia408::kCommandDisabled);  // the walk's first step: DISABLED
+    peers.valve_ignores_rpdo = true;
+    peers.valve = state;  // HOLD in answer to DISABLED is no obeying either
+    const int changed = drive.k;
+    drive.until([&] { return node.faults() != 0; }, 10);
+    CHECK(node.faults() == fault_bit(kFaultValveUncommanded));
+    CHECK(node.phase() == NodePhase::kSafe);
+    const int safe = drive.k - 1;
+    // ACTIVE at the first TPDO showing it (received in the tick after the change); HOLD once it answers
+    // the valve's first RPDO consumed after its NMT start
+    CHECK(safe - changed <= (state == cia408::ValveState::kActive ? 1 : 3));
+    drive.until([&] { return node.escalated(); }, 50);
+    CHECK(drive.k - 1 == safe + map.supervision.safe_state_periods);
+    for (const auto& [k, w] : drive.words) CHECK((w & 0x7) != cia408::kCommandActive);
+  }
+}
+
+TEST_CASE("ControllerNode: while the devices are first configured the valve gets DISABLED, even once it is started") {
+  // A sensor late to boot: the valve configured and OPERATIONAL long before the others, the walk held at
+  // DISABLED until every device is configured.
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.late = kDeviceP2;
+  peers.switched_on = 300;
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  drive.start_until_running();
+  REQUIRE(node.phase() == NodePhase::kRunning);
+  int enabling = -1;
+  for (const auto& [k, p] : drive.phases)
+    if (p == NodePhase::kEnabling && enabling < 0) enabling = k;
+  REQUIRE(enabling > 300);
+  CHECK(peers.sdo.devices[kDeviceValve].operational());
+  for (const auto& [k, w] : drive.words)  // up to the tick the last device is configured in
+    if (k < enabling) CHECK(w == cia408::kCommandDisabled);
+}
+
+TEST_CASE("ControllerNode: with a valve whose TPDO shows its state from before the SYNC's actuation, all runs") {
+  // A real valve may sample its status at the SYNC before it actuates the RPDO received before it. The walk
+  // and the confirmations wait for a status answering a later SYNC, and raise no fault on the stale one.
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.valve_reports_before_actuation = true;
+  peers.x = 0.001;
+  ControllerNode<Pid> a = pid_node(rig);
+  Drive<ControllerNode<Pid>> da(a, peers, 0);
+  da.start_until_running();
+  REQUIRE(a.phase() == NodePhase::kRunning);
+  for (int i = 0; i < 20; ++i) da.tick();
+  CHECK(a.faults() == 0);
+  ControllerNode<Pid> b = pid_node(rig);  // and a restart with the valve left ACTIVE
+  Drive<ControllerNode<Pid>> db(b, peers, da.k + 30);
+  db.start_until_running();
+  CHECK(b.phase() == NodePhase::kRunning);
+  CHECK(b.faults() == 0);
+  CHECK(walked_disabled_then_hold(db.words));
+  b.stop();
+  db.until([&] { return b.safe_confirmed() || b.escalated(); }, 20);
+  CHECK(b.safe_confirmed());
+}
+
+TEST_CASE("ControllerNode: a reset is refused until the valve has confirmed the safe state, so resets cannot hold off escalation") {
+  // The review's case: resetting at every safe tick while a fault recurred (and the valve ignored the safe
+  // RPDO, ACTIVE) gave no escalation in 2000 ticks.
   const RigConfig rig = load_rig();
   const CanMap& map = rig.can;
   Peers peers(map);
-  peers.valve = cia408::ValveState::kHold;
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  drive.start_until_running();
   peers.valve_ignores_rpdo = true;
+  peers.p1 = std::nan("");
+  drive.tick();
+  drive.tick();
+  REQUIRE(node.phase() == NodePhase::kSafe);
+  const int s = drive.k - 1;
+  while (!node.escalated() && drive.k < s + 100) {
+    CHECK_FALSE(node.reset_faults(drive.t()));
+    drive.tick();
+  }
+  CHECK(node.escalated());
+  CHECK(drive.k - 1 == s + map.supervision.safe_state_periods);
+  CHECK(node.counters().resets == 0);
+}
+
+TEST_CASE("ControllerNode: a fault while the start-up waits for the valve keeps the first safe RPDO's deadline") {
+  // The review's case: a sensor's EMCY 8 ticks in restarted the escalation window (first + 18, not first + 10).
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  Peers peers(map);
+  peers.valve = cia408::ValveState::kActive;  // PRE-OPERATIONAL and ACTIVE: its status word says so
   ControllerNode<Pid> node = pid_node(rig);
   Drive<ControllerNode<Pid>> drive(node, peers, 0);
   node.start(0.0);
-  drive.until([&] { return node.escalated(); }, 3000);
+  for (int i = 0; i < 8; ++i) drive.tick();
+  CanFrame emcy;
+  emcy.id = canopen::emcy_cob_id(static_cast<std::uint8_t>(map.pressure_p1.device.node_id));
+  emcy.dlc = 8;
+  emcy.data[0] = 0x10;
+  emcy.data[1] = 0x50;
+  drive.in.push_back(emcy);
+  drive.until([&] { return node.escalated(); }, 50);
+  CHECK(drive.k - 1 == map.supervision.safe_state_periods);
+}
+
+TEST_CASE("ControllerNode: starts once: start() after an escalation does not bring SYNC back") {
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.valve = cia408::ValveState::kActive;
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return node.escalated(); }, 50);
+  REQUIRE(node.escalated());
+  node.start(drive.t());
+  for (int i = 0; i < 10; ++i) CHECK(find(drive.tick(), canopen::kSyncCobId) == nullptr);
   CHECK(node.escalated());
-  CHECK((node.faults() & fault_bit(kFaultEnableTimeout)) != 0);
-  for (const auto& [k, w] : drive.words) CHECK((w & 0x7) != cia408::kCommandActive);
+}
+
+TEST_CASE("ControllerNode: a device that starts itself while being configured is reset again, never written PDOs") {
+  // The review's case: seven PDO parameter writes went to a self-started, OPERATIONAL position sensor, and the
+  // node ran. Reset each time it is found OPERATIONAL, it never gets configured: refused at its boot time.
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  peers.self_starting = kDevicePosition;
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  drive.start_until_running();
+  CHECK(node.phase() == NodePhase::kSafe);
+  CHECK(node.faults() == fault_bit(kFaultConfiguration + kDevicePosition));
+  CHECK(node.configuration_failure(kDevicePosition).kind == ConfigFailure::kBootTime);
+  CHECK(peers.pdo_writes_while_operational == 0);
+  CHECK(node.counters().nmt_resets > 10);
+}
+
+TEST_CASE("ControllerNode: devices rebooting in turn, never all configured at once, meet the enable timeout") {
+  // The review's case: P1 and P2 rebooting in turn, each right after its configuration, kept the node
+  // configuring for 20 s with no fault. The enable timeout runs from the first time each has been configured.
+  const RigConfig rig = load_rig();
+  const CanMap& map = rig.can;
+  Peers peers(map);
+  peers.rebooting = kDeviceP1;
+  peers.rebooting_too = kDeviceP2;
+  peers.reboot_every = 40;  // each is configured in about 15 ticks, then reboots 20 ticks after the other
+  peers.reboot_offset = 20;
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  drive.until([&] { return node.phase() == NodePhase::kRunning || node.phase() == NodePhase::kSafe; }, 4000);
+  CHECK(node.phase() == NodePhase::kSafe);
+  CHECK(node.faults() == fault_bit(kFaultEnableTimeout));
+  CHECK(drive.t() < 0.3 + map.bus.enable_timeout_s);
 }

@@ -250,7 +250,7 @@ TEST_CASE("SdoClient: each download size gets its own command byte, 0 bytes segm
   }
 }
 
-TEST_CASE("SdoClient: an answer that echoes another object is a protocol error, not this transfer's answer") {
+TEST_CASE("SdoClient: an answer that echoes another object is not this transfer's answer: it times out") {
   Server s;
   s.od[{0x1017, 0}] = {0x00, 0x00};
   s.echo_index_offset = 1;  // answers 0x1018 to a request for 0x1017
@@ -258,17 +258,13 @@ TEST_CASE("SdoClient: an answer that echoes another object is a protocol error, 
     CAPTURE(upload);
     SdoClient c;
     if (upload)
-      c.upload(16, 0x1017, 0, 0.1);
+      c.upload(16, 0x1017, 0, 0.01);
     else
-      c.download_u32(16, 0x1017, 0, 50, 2, 0.1);
+      c.download_u32(16, 0x1017, 0, 50, 2, 0.01);
     run(c, s);
-    CHECK(c.state() == SdoClient::State::kAborted);
-    CHECK(c.abort_code() == 0x05040001);
-    Frames out;
-    c.poll(1.0, out);  // the client's abort goes to the server, naming its own object
-    REQUIRE(out.size() == 1);
-    CHECK(out[0].data[0] == 0x80);
-    CHECK(canopen::get_u16(out[0], 1) == 0x1017);
+    CHECK(c.state() == SdoClient::State::kTimedOut);  // never taken for its answer
+    CHECK(s.received.back().data[0] == 0x80);  // the abort for the timeout, naming its own object
+    CHECK(canopen::get_u16(s.received.back(), 1) == 0x1017);
   }
 }
 

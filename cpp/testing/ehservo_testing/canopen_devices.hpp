@@ -61,6 +61,7 @@ class CanopenDevices {
       dev.od[{0x1018, 1}] = {static_cast<std::uint32_t>(params[d]->vendor_id), 4};
       dev.od[{0x1018, 2}] = {static_cast<std::uint32_t>(params[d]->product_code), 4};
     }
+    devices[kDeviceValve].od[{cia408::kIndexStatusWord, 0}] = {cia408::status_word(valve_state), 2};  // its status word
   }
 
   std::uint32_t value(int device, std::uint16_t index, std::uint8_t sub) const {
@@ -122,6 +123,7 @@ class CanopenDevices {
                   : low == 0x3 ? ValveState::kHold
                   : low & 0x1 ? ValveState::kDisabled
                                : ValveState::kInit;
+    devices[kDeviceValve].od[{cia408::kIndexStatusWord, 0}] = {cia408::status_word(valve_state), 2};
     const DeviceParams* params[kNodeDeviceCount] = {&map_.valve.device, &map_.position_sensor.device,
                                                     &map_.pressure_p1.device, &map_.pressure_p2.device};
     for (int d = 0; d < kNodeDeviceCount; ++d) {

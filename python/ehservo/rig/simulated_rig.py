@@ -523,6 +523,8 @@ class SimulatedRig:
         return counts / PERCENT_FULL_SCALE_COUNTS * self.full_scale
 
     def _emcy(self, dev: Device, code: int, register: int) -> None:
+        if dev.node.nmt.state == "STOPPED":  # CiA 301: a STOPPED device sends nothing but its heartbeat
+            return
         dev.node.emcy.send(code, register)
         self.record.emcy_sent.append((self.t_s, dev.node.emcy.cob_id, code))
 

@@ -12,10 +12,12 @@
 //   1. kStartup. From the first tick, every tick carries the valve RPDO
 //      DISABLED, setpoint 0, before its SYNC: a valve left ACTIVE by a dead
 //      master, still OPERATIONAL, stops at the first SYNC. The valve must
-//      confirm it (a TPDO answering the second SYNC or later with its power
-//      stage off) or send no TPDO at all by the third tick (not OPERATIONAL:
-//      it consumes no setpoint either); otherwise the node escalates after
-//      supervision.safe_state_periods (SafeStateSupervision).
+//      confirm it: a TPDO answering the second SYNC or later, or its status
+//      word 0x6041 read by SDO (a valve PRE-OPERATIONAL consumes no RPDO),
+//      with its power stage off; or stay silent to both until the read times
+//      out (absent, or STOPPED: it consumes no setpoint either). A valve that
+//      says anything else is escalated after supervision.safe_state_periods
+//      (SafeStateSupervision).
 //   2. In the tick the valve is confirmed, after its SYNC, NMT Reset
 //      Communication to every device not fresh from its boot-up. Reset
 //      Communication rather than Enter Pre-operational: it returns every
@@ -24,13 +26,17 @@
 //      starts from a known baseline whatever a previous master wrote, even
 //      objects this node does not write; and each device answers with its
 //      boot-up, from which its boot time runs. It leaves the application
-//      alone: the valve's device state machine stays DISABLED.
+//      alone: the valve's device state machine stays where step 1 left it,
+//      its power stage off.
 //   3. kConfiguring. Each device, after its boot-up, configured by SDO in
 //      PRE-OPERATIONAL and started by NMT (DeviceStartup). Valve RPDO DISABLED.
 //   4. kEnabling. Every device OPERATIONAL; the valve walked DISABLED → HOLD,
-//      each step answered by its status (ValveStateWalk). A device that
-//      reboots sends the node back to 3 with every sample forgotten; the valve
-//      stays at most HOLD meanwhile (DISABLED again if it is the one).
+//      each step answered by its status (ValveStateWalk); a valve reporting
+//      more than it was commanded, in answer, latches valve_uncommanded. A
+//      device that reboots sends the node back to 3 with its data forgotten;
+//      the valve stays at most HOLD meanwhile (DISABLED again if it is the
+//      one). The enable timeout runs from the first time every device has
+//      been configured.
 //   5. kRunning, from the tick the valve reports HOLD in answer and every
 //      device's TPDO answered the last SYNC, after the last (re)configuration:
 //      ACTIVE with the controller's u, computed from those samples, every tick.
@@ -152,9 +158,11 @@ class ControllerNode {
     stall_limit_ = (map_.bus.stale_sync_periods + 0.5) * map_.bus.sync_period_s;
   }
 
-  // Arms every timer at t and begins from boot-up. Faults already latched
-  // stay latched: only reset_faults() clears them.
+  // Arms every timer at t and begins from boot-up, once: a start after the
+  // first does nothing (after a fault the way back is reset_faults(), after
+  // an escalation there is none). Faults already latched stay latched.
   void start(Scalar t) noexcept {
+    if (started_) return;
     last_heartbeat_sent_ = t;
     nmt_state_ = canopen::NmtState::kBootUp;
     booted_ = false;
@@ -187,6 +195,8 @@ class ControllerNode {
       walk_.on_status(valve_, counters_.syncs);
       valve_safe_.on_status(valve_, counters_.syncs);
       if (valve_ == cia408::ValveState::kUnknown) latch(kFaultValveNotActive);
+      if ((phase_ == NodePhase::kConfiguring || phase_ == NodePhase::kEnabling) && walk_.disobeyed())
+        latch(kFaultValveUncommanded);
       if (phase_ == NodePhase::kRunning) check_running_valve();
       if (!(std::abs(sample_.spool_actual) <= map_.valve.plausible_spool_max * map_.valve.full_scale_command))
         latch(kFaultImplausibleSpool);
@@ -272,7 +282,7 @@ class ControllerNode {
         startup_[d].poll(t, request);
         for (const CanFrame& f : request) send(out, f);
       }
-    } else if (phase_ == NodePhase::kSafe) {
+    } else if (phase_ == NodePhase::kSafe || phase_ == NodePhase::kStartup) {
       FrameList<1> request;  // the valve's status word by SDO, until it confirms
       valve_safe_.poll(t, counters_.syncs, node_ids_[kDeviceValve], sdo_timeout(), request);
       for (const CanFrame& f : request) send(out, f);
@@ -317,8 +327,9 @@ class ControllerNode {
   // stopped SYNC and its heartbeat for good (the process should end).
   bool escalated() const noexcept { return phase_ == NodePhase::kEscalated; }
 
-  // Explicit reset of latched faults (in kSafe only; never after stop() or
-  // an escalation): the error-reset EMCY goes out with the next tick, which
+  // Explicit reset of latched faults, by a person: only in kSafe with the
+  // valve's safe state confirmed (never after stop() or an escalation), else
+  // refused (false). The error-reset EMCY goes out with the next tick, which
   // starts over from the start-up (the valve confirmed DISABLED, the devices
   // reset and configured again) with every received value forgotten, so the
   // node runs again only on fresh data (and resets a faulted valve with a
@@ -326,9 +337,10 @@ class ControllerNode {
   // defers the reset to the end of the tick that sends its EMCY: no fault
   // goes unreported. The reset clears the faults latched when it was asked
   // for; one latched since stays.
-  void reset_faults(Scalar t) noexcept {
-    if (phase_ != NodePhase::kSafe || stopping_) return;
+  bool reset_faults(Scalar t) noexcept {
+    if (phase_ != NodePhase::kSafe || stopping_ || !valve_safe_.confirmed()) return false;
     if (faults_.request_reset()) reset(t);
+    return true;
   }
 
   NodePhase phase() const noexcept { return phase_; }
@@ -376,7 +388,7 @@ class ControllerNode {
       supervision_[d].forget();
     }
     walk_.restart();
-    valve_safe_.begin(counters_.syncs, map_.supervision.safe_state_periods, /*read_by_sdo=*/false);
+    valve_safe_.begin(counters_.syncs, map_.supervision.safe_state_periods, SafeStateSupervision::Mode::kStartup);
     enable_started_ = kNever;
     valve_ = cia408::ValveState::kNotReady;
     setpoint_ = 0;
@@ -530,16 +542,17 @@ class ControllerNode {
   // configured has its heartbeat watched from now on, and once all are the
   // node enables.
   std::uint16_t configure_step(Scalar t) noexcept {
-    bool all = true;
+    bool all = true, all_once = true;
     for (int d = 0; d < kNodeDeviceCount; ++d) {
       if (startup_[d].judge(t, counters_.sdo_transfers)) refuse(d);
       if (startup_[d].configured() && !supervision_[d].watched()) supervision_[d].watch(t);
       all = all && startup_[d].configured();
+      all_once = all_once && startup_[d].configured_once();
     }
-    if (all) {
-      if (enable_started_ == kNever) enable_started_ = t;  // the enable timeout runs from the first time
-      phase_ = NodePhase::kEnabling;
-    }
+    // The enable timeout runs from the first time every device has been
+    // configured, even if never all at once (devices rebooting in turn).
+    if (all_once && enable_started_ == kNever) enable_started_ = t;
+    if (all) phase_ = NodePhase::kEnabling;
     // DISABLED while the devices are first configured; at most HOLD (the
     // walk's ceiling) while one is configured again.
     return walk_.step(counters_.syncs, enable_started_ == kNever ? cia408::kCommandDisabled : cia408::kCommandHold);
@@ -585,9 +598,14 @@ class ControllerNode {
     latch(cia408::is_fault(valve_) ? kFaultValveReported : kFaultValveNotActive);
   }
 
+  // From step 1, the valve has been commanded DISABLED since the start-up
+  // began: its supervision goes on from there.
   void enter_safe() noexcept {
+    if (phase_ == NodePhase::kStartup && valve_safe_.active())
+      valve_safe_.continue_as_safe();
+    else
+      valve_safe_.begin(counters_.syncs, map_.supervision.safe_state_periods, SafeStateSupervision::Mode::kSafe);
     phase_ = NodePhase::kSafe;
-    valve_safe_.begin(counters_.syncs, map_.supervision.safe_state_periods, /*read_by_sdo=*/true);
   }
 
   void escalate() noexcept {

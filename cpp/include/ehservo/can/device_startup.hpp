@@ -16,11 +16,14 @@
 //      dropped out of OPERATIONAL while the node is enabling).
 //
 // A boot-up message while the node is starting up starts it over from 2 (it
-// rebooted: its configuration is gone). Its boot time (bus.boot_time_s) runs
-// from the node's start or reset until its boot-up, then from its boot-up
+// rebooted: its configuration is gone); a heartbeat saying OPERATIONAL or
+// STOPPED while it is being configured (a device that started itself) sends
+// it back to 1: reset again. Its boot time (bus.boot_time_s) runs from the
+// node's start or reset until its first boot-up, then from that boot-up
 // until it is configured: a reboot after its configuration starts the clock
-// again, one during its configuration does not, so a device rebooting over
-// and over fails at its boot time instead of holding the start-up forever.
+// again, a reboot or reset during its configuration does not, so a device
+// rebooting over and over fails at its boot time instead of holding the
+// start-up forever.
 // Deterministic, allocation-free, noexcept: part of the node's real-time path.
 #pragma once
 
@@ -52,6 +55,8 @@ class DeviceStartup {
     released_ = false;
     reset_due_ = false;
     start_due_ = false;
+    booted_since_begin_ = false;
+    configured_once_ = false;
     armed_at_ = t;
     failure_ = ConfigFailure{};
     restart_plan();
@@ -72,12 +77,20 @@ class DeviceStartup {
   // a heartbeat. True if it starts the device's configuration over.
   bool on_heartbeat(canopen::NmtState state, Scalar t) noexcept {
     if (state != canopen::NmtState::kBootUp) {
-      if (state != canopen::NmtState::kPreOperational) fresh_ = false;
+      if (state == canopen::NmtState::kPreOperational) return false;
+      fresh_ = false;
+      if (stage_ == Stage::kConfiguring && released_) {  // out of PRE-OPERATIONAL: its PDOs may not be written
+        stage_ = Stage::kAwaitingBootUp;
+        reset_due_ = true;
+        restart_plan();
+      }
       return false;
     }
     fresh_ = true;
     if (stage_ == Stage::kFailed) return false;
-    if (stage_ != Stage::kConfiguring) armed_at_ = t;  // its own boot-up, not a reboot during its configuration
+    // its boot time from its first boot-up, and again from a reboot after its configuration
+    if (!booted_since_begin_ || stage_ == Stage::kConfigured) armed_at_ = t;
+    booted_since_begin_ = true;
     stage_ = Stage::kConfiguring;
     reset_due_ = false;
     start_due_ = false;
@@ -132,6 +145,7 @@ class DeviceStartup {
     sdo_ = SdoClient{};
     if (++step_ == plan_.count) {
       stage_ = Stage::kConfigured;
+      configured_once_ = true;
       start_due_ = true;
     }
     return false;
@@ -163,6 +177,9 @@ class DeviceStartup {
 
   Stage stage() const noexcept { return stage_; }
   bool configured() const noexcept { return stage_ == Stage::kConfigured; }
+  // Configured at least once since begin() (the node's enable timeout runs
+  // from the first time every device has been).
+  bool configured_once() const noexcept { return configured_once_; }
   const ConfigFailure& failure() const noexcept { return failure_; }
   std::uint8_t node_id() const noexcept { return node_id_; }
 
@@ -188,6 +205,8 @@ class DeviceStartup {
   bool released_ = false;   // the valve confirmed safe: resets and SDO may go out
   bool reset_due_ = false;
   bool start_due_ = false;
+  bool booted_since_begin_ = false;
+  bool configured_once_ = false;
   Scalar armed_at_ = 0;     // its boot time runs from here
   int step_ = 0;
   bool reading_back_ = false;

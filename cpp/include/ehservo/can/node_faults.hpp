@@ -42,6 +42,7 @@ enum NodeFault : int {
   // the first safe RPDO, or left it: escalated (SYNC and heartbeat stopped,
   // NMT Stop to the valve). Detail: the periods waited.
   kFaultSafeStateNotConfirmed = kFaultConfiguration + 4,
+  kFaultValveUncommanded,  // starting up, the valve reports a state above the one commanded, in answer to it
   kNodeFaultCount
 };
 using NodeFaultMask = std::uint64_t;
@@ -98,6 +99,7 @@ inline constexpr NodeFaultInfo kNodeFaults[kNodeFaultCount] = {
     {"configuration_p1", 0xFF06, detail::kRegVendor},
     {"configuration_p2", 0xFF06, detail::kRegVendor},
     {"safe_state_not_confirmed", 0xFF07, detail::kRegProfile},  // manufacturer: the valve disobeyed, escalated
+    {"valve_uncommanded", 0xFF02, detail::kRegProfile},  // manufacturer: the valve's CiA 408 state
 };
 
 // The latched faults. Each latches once, with the detail its EMCY carries

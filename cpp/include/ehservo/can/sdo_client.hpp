@@ -143,16 +143,19 @@ class SdoClient {
 
   // Hands the client a received frame: true if it was this transfer's
   // server answering (consumed), false otherwise.
-  // An abort naming another object than this transfer's is not this
-  // transfer's end (a stray one, say left over from a previous master's
-  // transfer): not consumed, the transfer goes on (and times out if nothing
-  // else comes).
+  // An abort, or an initiate response, naming another object than this
+  // transfer's is not this transfer's answer (a stray one, say to a previous
+  // master's request, or to another client's of the same server): not
+  // consumed, the transfer goes on (and times out if nothing else comes).
   bool on_frame(const CanFrame& f) noexcept {
     if (state_ != State::kBusy || !awaiting_ || f.error || f.extended || f.remote ||
         f.id != canopen::sdo_response_cob_id(node_))
       return false;
-    if (f.dlc == 8 && f.data[0] == 0x80) {  // the server aborted, naming the transfer it ends
-      if (!address_matches(f)) return false;
+    const bool names_an_object = f.dlc == 8 && (f.data[0] == 0x80 || (step_ == Step::kInitiateUpload &&
+                                                                        (f.data[0] & 0xE0) == 0x40) ||
+                                                (step_ == Step::kInitiateDownload && f.data[0] == 0x60));
+    if (names_an_object && !address_matches(f)) return false;
+    if (f.dlc == 8 && f.data[0] == 0x80) {  // the server aborted this transfer
       awaiting_ = false;
       abort_code_ = canopen::get_u32(f, 4);
       state_ = State::kAborted;
@@ -163,7 +166,7 @@ class SdoClient {
     const std::uint8_t cs = f.data[0];
     switch (step_) {
       case Step::kInitiateUpload:
-        if ((cs & 0xE0) != 0x40 || !address_matches(f)) return protocol_error(0x05040001);
+        if ((cs & 0xE0) != 0x40) return protocol_error(0x05040001);
         if (cs & 0x02) {  // expedited: the data are here
           size_ = (cs & 0x01) ? 4 - ((cs >> 2) & 0x3) : 4;
           std::memcpy(data_, &f.data[4], size_);
@@ -196,7 +199,7 @@ class SdoClient {
         return true;
       }
       case Step::kInitiateDownload:
-        if (cs != 0x60 || !address_matches(f)) return protocol_error(0x05040001);
+        if (cs != 0x60) return protocol_error(0x05040001);
         if (expedited()) {
           state_ = State::kDone;
         } else {

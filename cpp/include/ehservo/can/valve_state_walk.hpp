@@ -12,7 +12,8 @@
 // actuated at its SYNC, and a TPDO sampled at that SYNC may show the state
 // from before it). So a valve left HOLD or ACTIVE by a dead master, or a
 // stale status, never counts as the answer; a valve reporting a state above
-// the one asked for has not obeyed, and the walk starts over from DISABLED.
+// the one asked for has not obeyed (disobeyed(): the node latches a fault),
+// and the walk starts over from DISABLED.
 // cap: the highest command the node allows now (DISABLED while the devices
 // are first configured).
 #pragma once
@@ -62,6 +63,15 @@ class ValveStateWalk {
       answered_ = false;
     }
     return command_;
+  }
+
+  // The valve reports ACTIVE, which the walk never asks for (its power stage
+  // was confirmed off before the walk began, so no such status is stale), or
+  // HOLD in answer to DISABLED.
+  bool disobeyed() const noexcept {
+    using cia408::ValveState;
+    return status_ == ValveState::kActive ||
+           (answered_ && status_ == ValveState::kHold && command_ != cia408::kCommandHold);
   }
 
   // The valve reports HOLD in answer to HOLD: the node may run.
