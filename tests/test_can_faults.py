@@ -45,9 +45,8 @@ EMCY_CLASS = {"heartbeat": (0x8130, 0x11), "stale": (0x8250, 0x11), "not_operati
               "valve_uncommanded": (0xFF02, 0x21)}
 DEVICE_OF = {"valve": "valve", "position": "position_sensor", "p1": "pressure_p1", "p2": "pressure_p2"}
 # A run without faults: the valve confirmed DISABLED (step 1 of controller_node.hpp's start-up), the devices
-# released to be configured at CONFIGURING_FROM, running from RUNNING_FROM after the valve's walk.
-_CLEAN = run_in_process(RIG, 0.1)["phase"]
-CONFIGURING_FROM = int(np.argmax(_CLEAN == "configuring"))
+# configured, running from RUNNING_FROM after the valve's walk.
+_CLEAN = run_in_process(RIG, 0.3)["phase"]
 RUNNING_FROM = int(np.argmax(_CLEAN == "running"))
 STARTING = ["startup", "configuring", "enabling"]
 
@@ -131,16 +130,15 @@ def boot_time_bound(result, fault):
     return n + 1, n + 1
 
 
-def configuration_step_bound(index, subindex=0):
-    """A device whose start-up configuration fails at one object: from the tick the devices are released
-    (CONFIGURING_FROM), the node sends one SDO transfer per device per tick, step n of the plan
-    (can/device_configuration.hpp: 0x1000, 0x1018.1, 0x1018.2, 0x1017, ...) with tick CONFIGURING_FROM + n;
-    the answer, received at the next tick, refuses to enable there, exactly."""
-    plan = [(0x1000, 0), (0x1018, 1), (0x1018, 2), (0x1017, 0)]
+def configuration_step_bound(device, index, subindex=0):
+    """A device whose start-up configuration fails at one object: the node's request for it, sent in tick k
+    (found in the rig's record of SDO requests; rig time is the SYNC count), is answered before tick k + 1,
+    which refuses to enable, exactly."""
 
     def bound(result, fault):
-        k = CONFIGURING_FROM + plan.index((index, subindex)) + 1
-        return k, k
+        [k] = [periods(t) for t, cob, data in result["rig"].sdo_requests
+               if cob == 0x600 + MAP[device]["node_id"] and (data[1] | data[2] << 8, data[3]) == (index, subindex)][:1]
+        return k + 1, k + 1
 
     return bound
 
@@ -174,10 +172,10 @@ CASES = [
     ("error_passive", {"faults": ["error-passive@1.0"]}, 1.1, next_tick_bound),
     ("bus_off", {"faults": ["bus-off@1.0"]}, 1.1, next_tick_bound),
     ("configuration_p2", {"devices": ("valve", "position_sensor", "pressure_p1")}, 1.05, boot_time_bound),
-    ("configuration_valve", {"faults": ["identity:valve=0x0000ABCD@0"]}, 0.1, configuration_step_bound(0x1018, 1)),
+    ("configuration_valve", {"faults": ["identity:valve=0x0000ABCD@0"]}, 0.1, configuration_step_bound("valve", 0x1018, 1)),
     ("configuration_position", {"faults": ["sdo-abort:position_sensor=0x1017@0"]}, 0.1,
-     configuration_step_bound(0x1017)),
-    ("enable_timeout", {"faults": ["valve-not-ready@0"]}, 2.1, enable_bound),
+     configuration_step_bound("position_sensor", 0x1017)),
+    ("enable_timeout", {"faults": ["valve-not-ready@0"]}, 2.2, enable_bound),
     ("transport_write", {"transport_failures": [1.0]}, 1.1, next_tick_bound),
     ("transport_read", {"read_failures": [(ONSET - READ_LIMIT + 1 + i) * H for i in range(READ_LIMIT)]}, 1.1,
      onset_bound),
@@ -344,7 +342,7 @@ RECOVERY = [
     ("valve_fault", {"faults": ["valve-fault@1.0"]}, 1.25),  # the cause goes with the valve's own reset (R edge)
     ("valve_not_active", {"faults": ["valve-not-ready@1.0..1.1"]}, 1.25),
     ("bus_off", {"faults": ["bus-off@1.0"]}, 1.25),
-    ("enable_timeout", {"faults": ["valve-not-ready@0..2.06"]}, 2.1),  # the timeout at 2.04 s
+    ("enable_timeout", {"faults": ["valve-not-ready@0..2.15"]}, 2.2),  # the timeout at 2.11 s
     ("stale_position-late", {"faults": ["freeze:position_sensor@1.0..1.5"]}, 2.0),
     ("valve_fault-before-receive", {"faults": ["valve-fault@1.0"]}, (1.25, "before_receive")),
 ]
@@ -470,8 +468,9 @@ def test_an_sdo_abort_names_the_object_and_the_abort_and_stops_every_other_trans
                        "expected": round(MAP["position_sensor"]["heartbeat_period_s"] * 1000),
                        "abort_code": 0x06010002, "abort": "attempt to write a read only object"}
     rig = result["rig"]
-    tick = CONFIGURING_FROM + 3  # its fourth step
-    assert rig.refused_writes == [(tick * H, "position_sensor", 0x1017, 0)]
+    [(t, *_)] = [r for r in rig.sdo_requests if r[1] == 0x600 + MAP["position_sensor"]["node_id"]
+                 and r[2][:4] == bytes([0x2B, 0x17, 0x10, 0x00])]  # the write of 0x1017, expedited 2 bytes
+    assert rig.refused_writes == [(t, "position_sensor", 0x1017, 0)]
     [(k, *_)] = result["emcy"]
     # from the refusing tick on the node sends no SDO request to any device but the read of the valve's status
     # word that confirms its safe state

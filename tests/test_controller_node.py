@@ -271,10 +271,14 @@ def test_boot_up_then_the_valve_disabled_then_configuration_by_sdo_then_nmt_star
     assert [(f.id, f.data[:4]) for f in out if 0x600 < f.id < 0x680] == [(0x600 + NODES["valve"],
                                                                           bytes([0x40, 0x41, 0x60, 0x00]))]
     out = loop.step()  # its power stage off (PRE-OPERATIONAL, it consumes no setpoint either): confirmed
-    assert {f.id - 0x600 for f in out if 0x600 < f.id < 0x680} == set(NODES.values())  # configuring each
     assert not any(f.id == 0x000 for f in out)  # each fresh from its boot-up: nothing to reset
+    # configuring each, as many transfers a tick as the bus carries (one at 1 kHz and 1 Mbit/s), in turn
+    asked = [f.id - 0x600 for f in out if 0x600 < f.id < 0x680]
+    for _ in range(3):
+        asked += [f.id - 0x600 for f in loop.step() if 0x600 < f.id < 0x680]
+    assert sorted(asked) == sorted(NODES.values())
     starts = []
-    for _ in range(100):
+    for _ in range(300):
         out = loop.step()
         ids = [f.id for f in out]
         assert len(valve_rpdos(out)) == 1 and control_word(valve_rpdos(out)[0])[0] == 0x1  # every tick, DISABLED

@@ -19,7 +19,7 @@ CORPUS = Path(__file__).resolve().parent / "corpus"
 TICK, ANSWER, RESET = 0x01, 0x80, 0x10
 VALVE, POSITION, P1, P2 = 16, 32, 33, 34
 VALVE_TPDO, P1_TPDO = 0x190, 0x1A1
-RUNNING_AFTER = 80  # ticks: reset, configured, started and walked up with room to spare
+RUNNING_AFTER = 160  # ticks: confirmed, configured one SDO transfer a tick, started, walked up, with room
 
 
 def record(flags: int, cob_id: int = 0x123, data: bytes = b"", dt: int = 0) -> bytes:
@@ -40,8 +40,8 @@ def seeds() -> dict[str, bytes]:
         "nan_pressure_running": start + ticks(5) + ticks(1, cob_id=P1_TPDO, data=nan_p1) + ticks(20),
         "valve_fault_running": start + ticks(1, cob_id=VALVE_TPDO, data=struct.pack("<Hh", 0x0003, 0)) + ticks(20),
         "reboot_running": start + ticks(1, cob_id=0x700 + POSITION, data=b"\x00") + ticks(20),
-        "reboot_enabling": ticks(55) + ticks(1, cob_id=0x700 + VALVE, data=b"\x00") + ticks(60),
-        "reboot_configuring": ticks(20) + ticks(1, cob_id=0x700 + P2, data=b"\x00") + ticks(80),
+        "reboot_enabling": ticks(111) + ticks(1, cob_id=0x700 + VALVE, data=b"\x00") + ticks(160),
+        "reboot_configuring": ticks(40) + ticks(1, cob_id=0x700 + P2, data=b"\x00") + ticks(160),
         # after a fault the devices fall silent but for a valve reporting ACTIVE: escalated after safe_state_periods
         "valve_ignores_safe_state": start + ticks(1, cob_id=P1_TPDO, data=nan_p1)
         + ticks(15, flags=TICK, cob_id=VALVE_TPDO, data=active) + ticks(5),

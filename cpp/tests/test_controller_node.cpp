@@ -48,8 +48,10 @@ struct Peers {
   int switched_on = 0;
   int rebooting = -1;       // this device reboots every `reboot_every` ticks
   int reboot_every = 0;
-  int rebooting_too = -1;   // and this one too, `reboot_offset` ticks later each time
-  int reboot_offset = 0;
+  // The last configuration request to d since its boot-up: this device reboots, its boot-up answering it.
+  int reboots_at_last_request[kNodeDeviceCount] = {-1, -1, -1, -1};
+  int requests_since_boot[kNodeDeviceCount] = {};
+  unsigned pending_reboots = 0;  // by bit
   int self_starting = -1;   // this device goes OPERATIONAL by itself right after each boot-up
   int pdo_writes_while_operational = 0;  // SDO writes of PDO parameters to a device that was OPERATIONAL
   int reboot_device = -1;   // this device reboots (power cycle) once, at tick `reboot_at`
@@ -76,19 +78,13 @@ struct Peers {
     bool boots[kNodeDeviceCount] = {};
     if (late >= 0 && tick == switched_on) boots[late] = true;
     if (rebooting >= 0 && reboot_every > 0 && tick % reboot_every == 0) boots[rebooting] = true;
-    if (rebooting_too >= 0 && reboot_every > 0 && tick % reboot_every == reboot_offset) boots[rebooting_too] = true;
+
     if (self_starting >= 0 && !sdo.devices[self_starting].boot_up_due &&
         sdo.devices[self_starting].state == canopen::NmtState::kPreOperational)
       sdo.devices[self_starting].state = canopen::NmtState::kOperational;  // its boot-up went out last tick
     if (reboot_device >= 0 && tick == reboot_at) boots[reboot_device] = true;
-    for (int d = 0; d < kNodeDeviceCount; ++d) {
-      if (!boots[d]) continue;
-      testing::CanopenDevices::Device& dev = sdo.devices[d];
-      dev.od = testing::CanopenDevices(map).devices[d].od;  // a power cycle: its identity alone
-      dev.state = canopen::NmtState::kPreOperational;
-      dev.boot_up_due = true;
-      if (d == kDeviceValve) valve = cia408::ValveState::kInit;
-    }
+    for (int d = 0; d < kNodeDeviceCount; ++d)
+      if (boots[d]) power_cycle(d);
     ++tick;
     const cia408::ValveState before = valve;
     for (const CanFrame& f : out) {
@@ -108,6 +104,13 @@ struct Peers {
         in.push_back(testing::CanopenDevices::sdo_abort(position_id, f, 0x06090030));
         continue;
       }
+      for (int d = 0; d < kNodeDeviceCount; ++d) {
+        if (f.id != canopen::sdo_request_cob_id(sdo.devices[d].id) || reboots_at_last_request[d] < 0) continue;
+        const DeviceConfigurationPlan plan = configuration_plan(map, d);
+        int requests = 0;
+        for (int i = 0; i < plan.count; ++i) requests += plan.steps[i].write ? 2 : 1;
+        if (++requests_since_boot[d] == requests) pending_reboots |= 1u << reboots_at_last_request[d];
+      }
       const bool was_operational = reboot_device >= 0 && sdo.devices[reboot_device].operational();
       for (int d = 0; d < kNodeDeviceCount; ++d) {
         const std::uint16_t index = canopen::get_u16(f, 1);
@@ -118,6 +121,9 @@ struct Peers {
       sdo.take(f, in);
       if (reboot_device >= 0 && !was_operational && sdo.devices[reboot_device].operational()) started_at = tick;
     }
+    for (int d = 0; d < kNodeDeviceCount; ++d)  // rebooted by this tick's requests: its boot-up answers them
+      if (pending_reboots >> d & 1u) power_cycle(d);
+    pending_reboots = 0;
     for (int d = 0; d < kNodeDeviceCount; ++d)
       if (!off(d)) in.push_back(sdo.devices[d].heartbeat());
     sdo.devices[kDeviceValve].od[{cia408::kIndexStatusWord, 0}] = {cia408::status_word(valve), 2};  // by SDO too
@@ -132,6 +138,15 @@ struct Peers {
       if (sends(kDeviceP2)) in.push_back(pressure(map.pressure_p2, p2));
     }
     return in;
+  }
+
+  void power_cycle(int d) {
+    testing::CanopenDevices::Device& dev = sdo.devices[d];
+    dev.od = testing::CanopenDevices(map).devices[d].od;  // its identity alone
+    dev.state = canopen::NmtState::kPreOperational;
+    dev.boot_up_due = true;
+    requests_since_boot[d] = 0;
+    if (d == kDeviceValve) valve = cia408::ValveState::kInit;
   }
 
   CanFrame status() const {
@@ -1025,10 +1040,8 @@ TEST_CASE("ControllerNode: devices rebooting in turn, never all configured at on
   const RigConfig rig = load_rig();
   const CanMap& map = rig.can;
   Peers peers(map);
-  peers.rebooting = kDeviceP1;
-  peers.rebooting_too = kDeviceP2;
-  peers.reboot_every = 40;  // each is configured in about 15 ticks, then reboots 20 ticks after the other
-  peers.reboot_offset = 20;
+  peers.reboots_at_last_request[kDeviceP1] = kDeviceP2;  // P1 about configured: P2 reboots, and the other way
+  peers.reboots_at_last_request[kDeviceP2] = kDeviceP1;
   ControllerNode<Pid> node = pid_node(rig);
   Drive<ControllerNode<Pid>> drive(node, peers, 0);
   node.start(0.0);

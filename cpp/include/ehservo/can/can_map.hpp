@@ -240,6 +240,14 @@ struct CanMap {
 // stuffable bits can take (one per four after the first).
 inline constexpr int worst_case_frame_bits(int dlc) noexcept { return 47 + 8 * dlc + (34 + 8 * dlc - 1) / 4; }
 
+// The heartbeats of the controller and of every device, worst case, in bits per second.
+inline Scalar heartbeat_bits_per_s(const CanMap& m) noexcept {
+  return worst_case_frame_bits(1) * (1 / m.bus.heartbeat_period_s + 1 / m.valve.device.heartbeat_period_s +
+                                     1 / m.position_sensor.device.heartbeat_period_s +
+                                     1 / m.pressure_p1.device.heartbeat_period_s +
+                                     1 / m.pressure_p2.device.heartbeat_period_s);
+}
+
 // Bus load of one control period, worst case: SYNC, the valve RPDO and the
 // four TPDOs answering the SYNC (heartbeats add < 0.5 % and are included).
 inline Scalar predicted_bus_load(const CanMap& m) noexcept {
@@ -247,12 +255,19 @@ inline Scalar predicted_bus_load(const CanMap& m) noexcept {
                             worst_case_frame_bits(m.position_sensor.device.tpdo_dlc) +
                             worst_case_frame_bits(m.pressure_p1.device.tpdo_dlc) +
                             worst_case_frame_bits(m.pressure_p2.device.tpdo_dlc);
-  const Scalar heartbeats = worst_case_frame_bits(1) * (1 / m.bus.heartbeat_period_s +
-                                                        1 / m.valve.device.heartbeat_period_s +
-                                                        1 / m.position_sensor.device.heartbeat_period_s +
-                                                        1 / m.pressure_p1.device.heartbeat_period_s +
-                                                        1 / m.pressure_p2.device.heartbeat_period_s);
-  return (per_period / m.bus.sync_period_s + heartbeats) / m.bus.bitrate_bit_s;
+  return (per_period / m.bus.sync_period_s + heartbeat_bits_per_s(m)) / m.bus.bitrate_bit_s;
+}
+
+// The SDO transfers (an 8-byte request and its 8-byte answer) one period
+// carries at start-up within bus.max_bus_load, beside the period's SYNC and
+// valve RPDO and the heartbeats: at least one, at most one for each of the
+// four devices. One a period at 1 kHz and 1 Mbit/s, where four (8 frames,
+// 1,080 bits worst case) would overrun the bus.
+inline int sdo_transfers_per_period(const CanMap& m) noexcept {
+  const Scalar budget = m.bus.max_bus_load * m.bus.bitrate_bit_s * m.bus.sync_period_s - worst_case_frame_bits(0) -
+                        worst_case_frame_bits(4) - heartbeat_bits_per_s(m) * m.bus.sync_period_s;
+  const Scalar n = std::floor(budget / (2 * worst_case_frame_bits(8)));
+  return n < 1 ? 1 : (n > 4 ? 4 : static_cast<int>(n));
 }
 
 }  // namespace ehservo

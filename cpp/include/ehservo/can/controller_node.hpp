@@ -29,7 +29,9 @@
 //      alone: the valve's device state machine stays where step 1 left it,
 //      its power stage off.
 //   3. kConfiguring. Each device, after its boot-up, configured by SDO in
-//      PRE-OPERATIONAL and started by NMT (DeviceStartup). Valve RPDO DISABLED.
+//      PRE-OPERATIONAL and started by NMT (DeviceStartup), as many transfers
+//      a period as the bus carries within max_bus_load (one at 1 kHz and
+//      1 Mbit/s), the devices taking turns. Valve RPDO DISABLED.
 //   4. kEnabling. Every device OPERATIONAL; the valve walked DISABLED → HOLD,
 //      each step answered by its status (ValveStateWalk); a valve reporting
 //      more than it was commanded, in answer, latches valve_uncommanded. A
@@ -156,6 +158,7 @@ class ControllerNode {
       supervision_[d] = DeviceSupervision(device(d).heartbeat_timeout_s + half);
     }
     stall_limit_ = (map_.bus.stale_sync_periods + 0.5) * map_.bus.sync_period_s;
+    sdo_per_tick_ = sdo_transfers_per_period(map_);
   }
 
   // Arms every timer at t and begins from boot-up, once: a start after the
@@ -276,12 +279,15 @@ class ControllerNode {
     }
     send_valve(out, command);  // first of the tick's own frames: the safe state, whatever else is due
     if (phase_ == NodePhase::kConfiguring && !faults_.any()) {
-      for (int d = 0; d < kNodeDeviceCount; ++d) {
-        if (out.size() + reserved() >= kNodeFramesCapacity) break;
+      // At most sdo_transfers_per_period() requests, the devices taking turns at going first.
+      int budget = sdo_per_tick_;
+      for (int i = 0; i < kNodeDeviceCount && budget > 0 && out.size() + reserved() < kNodeFramesCapacity; ++i) {
         FrameList<1> request;
-        startup_[d].poll(t, request);
+        startup_[(sdo_turn_ + i) % kNodeDeviceCount].poll(t, request);
         for (const CanFrame& f : request) send(out, f);
+        budget -= static_cast<int>(request.size());
       }
+      sdo_turn_ = (sdo_turn_ + 1) % kNodeDeviceCount;
     } else if (phase_ == NodePhase::kSafe || phase_ == NodePhase::kStartup) {
       FrameList<1> request;  // the valve's status word by SDO, until it confirms
       valve_safe_.poll(t, counters_.syncs, node_ids_[kDeviceValve], sdo_timeout(), request);
@@ -710,6 +716,8 @@ class ControllerNode {
   FaultLatch faults_;
   int read_errors_in_a_row_ = 0;
   Scalar stall_limit_ = 0;  // a gap between ticks longer than this is a stall: stale_sync_periods + 0.5 periods
+  int sdo_per_tick_ = 1;    // SDO requests a tick may send (sdo_transfers_per_period)
+  int sdo_turn_ = 0;        // the device whose request goes first this tick
   Scalar last_tick_ = 0;
   Scalar enable_started_ = kNever;  // every device first configured: running within enable_timeout_s
   Scalar run_started_ = 0;
