@@ -1050,3 +1050,32 @@ TEST_CASE("ControllerNode: devices rebooting in turn, never all configured at on
   CHECK(node.faults() == fault_bit(kFaultEnableTimeout));
   CHECK(drive.t() < 0.3 + map.bus.enable_timeout_s);
 }
+
+TEST_CASE("ControllerNode: the start-up's SDO requests stay within the bus's budget, the devices taking turns") {
+  // At 1 kHz and 1 Mbit/s one SDO transfer (two 8-byte frames) a period fits max_bus_load = 0.6 beside SYNC,
+  // the valve RPDO and the heartbeats; one for each of the four devices (8 frames, 1,080 bits) would not.
+  const RigConfig rig = load_rig();
+  CHECK(sdo_transfers_per_period(rig.can) == 1);
+  CanMap slow = rig.can;
+  slow.bus.sync_period_s = 0.04;
+  CHECK(sdo_transfers_per_period(slow) == 4);
+  Peers peers(rig.can);
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> drive(node, peers, 0);
+  node.start(0.0);
+  int asked[kNodeDeviceCount] = {};
+  int ticks = 0;
+  while (node.phase() != NodePhase::kRunning && ticks++ < 1000) {
+    const NodeFrames& out = drive.tick();
+    int requests = 0;
+    for (const CanFrame& f : out)
+      for (int d = 0; d < kNodeDeviceCount; ++d)
+        if (f.id == canopen::sdo_request_cob_id(static_cast<std::uint8_t>(peers.sdo.devices[d].id))) {
+          ++requests;
+          if (node.phase() == NodePhase::kConfiguring && ticks < 12) ++asked[d];
+        }
+    CHECK(requests <= 1);
+  }
+  REQUIRE(node.phase() == NodePhase::kRunning);
+  for (int d = 0; d < kNodeDeviceCount; ++d) CHECK(asked[d] >= 2);  // in turn: each asked within the first ticks
+}
