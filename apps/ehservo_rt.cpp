@@ -56,8 +56,6 @@
 #include <atomic>
 #include <new>
 namespace {
-
-constexpr int kMaxReadsPerPeriod = 64;  // 8x the frames a period carries
 thread_local bool g_counting = false;  // the loop's thread only, not the telemetry writer
 std::atomic<unsigned long long> g_allocations{0};
 }  // namespace
