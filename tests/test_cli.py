@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ehservo
-from ehservo import cli, report
+from ehservo import cli, figures, report
 from ehservo.metrics import METRIC_KEYS
 
 CASE1 = str(ehservo.case_path(1))
@@ -186,7 +186,7 @@ def test_failure_while_running_leaves_no_files(tmp_path, monkeypatch, capsys):
     def broken(*args, **kwargs):
         raise RuntimeError("figure failed")
 
-    monkeypatch.setattr(cli.figures, "write_case_figures", broken)
+    monkeypatch.setattr(figures, "write_case_figures", broken)
     out = tmp_path / "out"
     with pytest.raises(RuntimeError, match="figure failed"):
         cli.main(["simulate", CASE2, "--controller", "PID", "--out", str(out)])
@@ -237,12 +237,12 @@ def test_no_trace_writes_metrics_only(tmp_path, capsys):
 def test_the_trace_figures_say_they_are_decimated(monkeypatch, tmp_path):
     config = ehservo.load_case(2, {"simulation.duration_s": 6.0})
     titles = []
-    monkeypatch.setattr(cli.figures, "save_figure", lambda fig, path: titles.append(fig._suptitle.get_text()) or path)
-    cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1", trace_every=10)}, "Case 2").write_all(
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: titles.append(fig._suptitle.get_text()) or path)
+    figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1", trace_every=10)}, "Case 2").write_all(
         tmp_path, "x")
     assert titles and all("one sample in 10, every 0.001 s; metrics from every sample" in t for t in titles)
     titles.clear()
-    cli.figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1")}, "Case 2").write_all(tmp_path, "x")
+    figures.CaseFigures(config, {"C1": ehservo.simulate(config, "C1")}, "Case 2").write_all(tmp_path, "x")
     assert titles and not any("one sample in" in t for t in titles)
 
 

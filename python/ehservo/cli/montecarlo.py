@@ -1,0 +1,76 @@
+"""``ehservo montecarlo``: every controller on many plants drawn from the uncertainty box, on Dask."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+from ehservo.cli.common import (UsageError, check_controllers, check_out_dir, cluster_arguments, cluster_options,
+                                parse_set, plant_set, plant_set_arguments, scenario_file, shown, staged)
+from ehservo.scenarios import toml_literal
+
+MAX_SAMPLES = 10_000_000  # plants of one Monte Carlo set: a million chunks of tasks at most
+
+
+def add_parser(subparsers) -> None:
+    mc = subparsers.add_parser("montecarlo", help="every controller on many plants drawn from the uncertainty box, "
+                               "on Dask",
+                               description="Draws N plants (θ's physical parameters over Table 2's box and a margin "
+                               "beyond, spool bandwidth, sensor noise, disturbances; see ehservo.robustness.plants), "
+                               "runs every controller named on each in C++ batches on Dask, and writes "
+                               "DIR/runs.parquet (one row per sample and controller), DIR/summary.md and "
+                               "DIR/max_error.png, DIR/worst_<KEY>.png.")
+    mc.add_argument("scenario", metavar="SCENARIO", help="a case number (1, 2, 3) or a scenario file")
+    mc.add_argument("--samples", type=int, required=True, metavar="N", help="plants to draw")
+    plant_set_arguments(mc, "sample i depends on (seed, i) alone (default 1)")
+    mc.add_argument("--controller", action="append", metavar="KEY",
+                    help="controller to run (repeatable; default: all)")
+    mc.add_argument("--threads", type=int, default=1,
+                    help="threads of the C++ batch runner per Dask task (default 1)")
+    cluster_arguments(mc)
+    mc.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    mc.set_defaults(func=run)
+
+
+def run(args, out: TextIO) -> int:
+    from ehservo.cluster import ClusterError, dask_client
+    from ehservo.robustness import report as mc_report
+    from ehservo.robustness.runner import run_plants
+
+    if not 1 <= args.samples <= MAX_SAMPLES:
+        raise UsageError(f"--samples must lie in [1, {MAX_SAMPLES:,}], got {args.samples}")
+    if not 1 <= args.threads <= 256:
+        raise UsageError(f"--threads must lie in [1, 256], got {args.threads}")
+    workers = cluster_options(args.workers)
+    path = scenario_file(args.scenario)
+    out_dir = check_out_dir(args.out)
+    plants, base = plant_set(args, path, parse_set(args.set))
+    keys = check_controllers(base, args.controller)
+    where = args.scheduler or f"a LocalCluster of {workers} workers"
+    out.write(f"{args.samples} plants × {len(keys)} controllers ({', '.join(keys)}) of {path}, drawn: "
+              f"{', '.join(plants.vary)} (margin {plants.margin:g}, seed {plants.seed}), on {where}\n")
+    out.flush()
+    started = time.perf_counter()
+    try:
+        with dask_client(workers, args.scheduler) as client:
+            rows = run_plants(client, plants, args.samples, keys, threads=args.threads, progress=sys.stderr)
+    except ClusterError as exc:
+        raise UsageError(str(exc)) from None
+    elapsed = time.perf_counter() - started
+    stats = mc_report.statistics(rows, keys)
+    out.write("\n".join(mc_report.statistics_table(stats)) + "\n")
+    with staged(out_dir) as (staging, written):
+        mc_report.write_parquet(staging / "runs.parquet", rows)
+        title = f"Monte Carlo: {base.name}, {args.samples} plants"
+        pngs = [mc_report.distribution_figure(rows, keys, staging / "max_error.png", title).name]
+        pngs += [mc_report.worst_figure(rows, k, staging / f"worst_{k}.png", title).name for k in keys]
+        setup = [f"scenario `{shown(path)}`" + (f", overrides {', '.join(f'`{k} = {toml_literal(v)}`' for k, v in plants.overrides)}"
+                                                if plants.overrides else ""),
+                 f"{args.samples} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, margin "
+                 f"{plants.margin:g} (distributions: `ehservo.robustness.plants`)",
+                 f"{len(rows)} runs in {elapsed:.1f} s on {where} ({len(rows) / elapsed:.0f} runs/s)",
+                 "every run: `runs.parquet`, one row per (sample, controller)"]
+        (staging / "summary.md").write_text(mc_report.summary_markdown(title, setup, stats, pngs), encoding="utf-8")
+    out.write(f"wrote {len(written)} files to {out_dir} in {time.perf_counter() - started:.1f} s\n")
+    return 0
