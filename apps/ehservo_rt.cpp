@@ -2,6 +2,7 @@
 //
 //   ehservo-rt --config RIG.toml [--can IFACE] [--duration S|inf] [--log FILE] [--require-rt] [--priority N]
 //   ehservo-rt --config RIG.toml --sim [--period S] [--duration S|inf] [--log FILE] [--require-rt] [--priority N]
+//   ehservo-rt --config RIG.toml --excite PLAN.toml [--can IFACE | --sim] [--duration S|inf] --log FILE
 //   ehservo-rt --check-config RIG.toml
 //   ehservo-rt --version
 //
@@ -11,6 +12,11 @@
 // (software in the loop), the same controller. --check-config validates the
 // rig file and its scenario and exits (0 valid, 2 not), touching no bus: for
 // systemd's ExecStartPre. --duration inf runs until SIGINT or SIGTERM.
+// --excite runs a commissioning plan (config/excitation_file.hpp) instead of
+// the rig's controller, with the same start-up and fail-safes, its safety
+// envelope enforced in every tick (with --sim as well, on the in-process
+// plant); it ends when the plan does (or at --duration), the valve
+// confirmed safe, and its telemetry is what `ehservo identify` reads.
 // Each period: read → update → write, then clock_nanosleep to the next
 // absolute deadline. Setup (parsing, socket, buffers, mlockall, SCHED_FIFO,
 // the 0 µs CPU latency request) happens before the loop; the loop allocates
@@ -44,6 +50,7 @@
 
 #include "ehservo/can/controller_node.hpp"
 #include "ehservo/can/socketcan_transport.hpp"
+#include "ehservo/config/excitation_file.hpp"
 #include "ehservo/config/rig_file.hpp"
 #include "ehservo/rt/realtime_loop.hpp"
 #include "ehservo/sim/scenario.hpp"
@@ -99,7 +106,9 @@ struct Options {
   std::string can;  // empty: the rig file's can_interface
   std::string log;
   std::string check_config;
-  double duration_s = 10.0;  // infinity: until SIGINT/SIGTERM
+  std::string excite;  // an excitation plan instead of the rig's controller
+  double duration_s = 10.0;  // infinity: until SIGINT/SIGTERM (--excite: until the plan ends)
+  bool duration_given = false;
   double period_s = 0;  // --sim only: a loop period other than the rig's SYNC period
   bool sim = false;
   bool require_rt = false;
@@ -109,6 +118,7 @@ struct Options {
 constexpr const char* kUsage =
     "usage: ehservo-rt --config RIG.toml [--can IFACE | --sim [--period S]] [--duration S|inf] [--log FILE]\n"
     "                  [--require-rt] [--priority N]\n"
+    "       ehservo-rt --config RIG.toml --excite PLAN.toml [--can IFACE | --sim] [--duration S|inf] --log FILE\n"
     "       ehservo-rt --check-config RIG.toml\n"
     "       ehservo-rt --version\n";
 
@@ -137,7 +147,8 @@ Options parse(int argc, char** argv) {
     if (a == "--config") o.config = value("--config");
     else if (a == "--can") o.can = value("--can");
     else if (a == "--log") o.log = value("--log");
-    else if (a == "--duration") o.duration_s = parse_number("--duration", value("--duration"));
+    else if (a == "--duration") o.duration_s = parse_number("--duration", value("--duration")), o.duration_given = true;
+    else if (a == "--excite") o.excite = value("--excite");
     else if (a == "--priority") o.priority = static_cast<int>(parse_number("--priority", value("--priority")));
     else if (a == "--period") o.period_s = parse_number("--period", value("--period"));
     else if (a == "--sim") o.sim = true;
@@ -163,6 +174,11 @@ Options parse(int argc, char** argv) {
   if (o.priority < 1 || o.priority > 99) usage_error("--priority must lie in [1, 99]");
   if (o.period_s != 0 && !o.sim) usage_error("--period is for --sim only: on the bus the period is the SYNC period");
   if (o.period_s != 0 && !(o.period_s >= 1e-5 && o.period_s <= 1.0)) usage_error("--period must lie in [1e-5, 1] s");
+  if (!o.excite.empty() && o.period_s != 0)
+    usage_error("--period does not go with --excite: the plan is checked against the rig's SYNC period");
+  if (!o.excite.empty() && o.log.empty())
+    usage_error("--excite needs --log FILE: the telemetry is what the identification reads");
+  if (!o.excite.empty() && !o.duration_given) o.duration_s = INFINITY;  // until the plan ends
   return o;
 }
 
@@ -225,15 +241,26 @@ void node_period(Node& node, ehservo::SocketCanTransport& bus, ehservo::Scalar t
   }
 }
 
+// Every problem a configuration file has, on stderr.
+void report_issues(const std::vector<ehservo::ConfigIssue>& issues) {
+  if (issues.empty()) return;
+  std::fprintf(stderr, "ehservo-rt: error: %zu problem%s in the configuration:\n", issues.size(),
+               issues.size() == 1 ? "" : "s");
+  for (const ehservo::ConfigIssue& i : issues) std::fprintf(stderr, "  %s\n", i.str().c_str());
+}
+
 // The rig file loaded and validated, or every problem on stderr.
 std::optional<ehservo::RigConfig> load_rig(const std::string& path) {
   ehservo::RigLoadResult loaded = ehservo::load_rig_file(path);
-  if (!loaded.issues.empty()) {
-    std::fprintf(stderr, "ehservo-rt: error: %zu problem%s in the configuration:\n", loaded.issues.size(),
-                 loaded.issues.size() == 1 ? "" : "s");
-    for (const ehservo::ConfigIssue& i : loaded.issues) std::fprintf(stderr, "  %s\n", i.str().c_str());
-  }
+  report_issues(loaded.issues);
   return std::move(loaded.config);
+}
+
+// The excitation plan a run follows, ended once it has run all its steps.
+template <class Controller>
+bool plan_done(const Controller& controller, ehservo::Scalar t_run) {
+  const ehservo::ExcitationCommand* e = controller.template get_if<ehservo::ExcitationCommand>();
+  return e != nullptr && e->finished(t_run);
 }
 
 }  // namespace
@@ -256,6 +283,13 @@ int main(int argc, char** argv) {
   const std::optional<RigConfig> loaded = load_rig(opt.config);
   if (!loaded) return kExitUsage;
   const RigConfig& rig = *loaded;
+  std::optional<ExcitationConfig> excitation;
+  if (!opt.excite.empty()) {
+    ExcitationLoadResult plan = load_excitation_file(opt.excite, rig);
+    report_issues(plan.issues);
+    if (!plan.config) return kExitUsage;
+    excitation = std::move(plan.config);
+  }
   const std::string interface = opt.can.empty() ? rig.can_interface : opt.can;
   const bool logging = !opt.log.empty();
   const double period_s = opt.period_s != 0 ? opt.period_s : rig.can.bus.sync_period_s;
@@ -281,10 +315,15 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "ehservo-rt: error: CAN interface %s: %s\n", interface.c_str(), err.c_str());
       return kExitRuntimeError;
     }
-    node.emplace(make_controller_node(rig));
+    node.emplace(excitation ? make_excitation_node(rig, *excitation) : make_controller_node(rig));
   }
   const ControllerSpec& spec = rig.controller_spec();
-  AnyController controller = make_controller(rig.scenario, spec, period_s);  // --sim only; the node has its own
+  // --sim only (the node has its own): the rig's controller or the plan, its envelope checked here.
+  AnyController controller = excitation ? AnyController(ExcitationCommand(excitation->plan, period_s))
+                                        : make_controller(rig.scenario, spec, period_s);
+  const SafetyEnvelope envelope = excitation ? excitation->envelope : SafetyEnvelope{};
+  NodeFaultMask sim_faults = 0;
+  Scalar sim_u_last = 0;
   const AsymmetricCylinder plant = make_plant(rig.scenario);
   SimulationParams sim_params = rig.scenario.simulation;  // the plant keeps its RK4 step at any loop period
   const double plant_step = sim_params.controller_period_s / sim_params.plant_substeps;
@@ -327,8 +366,11 @@ int main(int argc, char** argv) {
   }
   if (opt.require_rt && !(mem.empty() && fifo.empty())) return kExitNoRt;
   pthread_sigmask(SIG_UNBLOCK, &stops, nullptr);
-  std::printf("ehservo-rt: %s, controller %s (%s), %.0f us period, %s, predicted bus load %.1f %%\n",
-              rig.name.c_str(), spec.key.c_str(), spec.label.c_str(), period_s * 1e6,
+  const std::string running = excitation ? "excitation plan " + excitation->name + " (" +
+                                               std::to_string(static_cast<int>(excitation->plan.duration_s())) + " s)"
+                                         : "controller " + spec.key + " (" + spec.label + ")";
+  std::printf("ehservo-rt: %s, %s, %.0f us period, %s, predicted bus load %.1f %%\n", rig.name.c_str(),
+              running.c_str(), period_s * 1e6,
               opt.sim ? "plant in-process (--sim)" : ("SocketCAN " + interface).c_str(),
               100 * predicted_bus_load(rig.can));
   std::fflush(stdout);
@@ -341,7 +383,8 @@ int main(int argc, char** argv) {
   BusStats stats;
   std::size_t k = 0;
   NodeFrames out;
-  for (; k < periods && !g_stop.load(std::memory_order_relaxed) && !(node && node->escalated()); ++k) {
+  bool plan_ended = false;  // --excite: every step run, or a fault latched
+  for (; k < periods && !g_stop.load(std::memory_order_relaxed) && !(node && node->escalated()) && !plan_ended; ++k) {
     const std::int64_t late = clock.wait();
     histogram->add(late);
     // Time counts the periods an overrun skipped, so timeouts see a stall.
@@ -361,6 +404,8 @@ int main(int argc, char** argv) {
       row.p1 = s.measurement.p1_pa;
       row.p2 = s.measurement.p2_pa;
       row.u = s.u;
+      row.spool = s.spool_actual;
+      row.step = d.plan_step;
       row.phase = static_cast<int>(node->phase());
       row.valve = static_cast<int>(s.valve);
       row.faults = node->faults();
@@ -370,6 +415,8 @@ int main(int argc, char** argv) {
       row.z1 = d.z1;
       row.z2 = d.z2;
       row.z3 = d.z3;
+      plan_ended = excitation && (node->faults() != 0 ||
+                                  (node->phase() == NodePhase::kRunning && plan_done(node->controller(), s.t_run)));
     } else {
       // read: sample the in-process plant; update: the controller; write: hold u over the period.
       // The simulated plant advances one period per iteration, so its time is k·h whatever the
@@ -377,8 +424,15 @@ int main(int argc, char** argv) {
       const Scalar ts = static_cast<Scalar>(k) * period_s;
       const Reference r = evaluate(rig.scenario.trajectory, ts);
       const Measurement y = sim_plant.measure(ts);
-      const Scalar u = controller.update(ts, r, y);
+      // The node's checks of an excitation run (controller_node.hpp), in the same order.
+      const auto latch = [&](const SafetyEnvelope::Breach& b) { sim_faults |= b.fault >= 0 ? fault_bit(b.fault) : 0; };
+      latch(envelope.measurement(y));
+      Scalar u = sim_faults ? 0 : controller.update(ts, r, y);
       const ControllerDiagnostics& d = controller.diagnostics();
+      if (d.check_failure) sim_faults |= fault_bit(kFaultDirectionCheck);
+      if (!sim_faults) latch(envelope.command(u, sim_u_last, period_s));
+      if (sim_faults) u = 0;  // the safe state: the spool centred
+      sim_u_last = u;
       sim_plant.hold(u, ts);
       row.t_run = ts;
       row.x1d = r.x;
@@ -387,15 +441,18 @@ int main(int argc, char** argv) {
       row.p1 = y.p1_pa;
       row.p2 = y.p2_pa;
       row.u = u;
-      row.phase = static_cast<int>(NodePhase::kRunning);
-      row.valve = static_cast<int>(cia408::ValveState::kActive);
-      row.faults = 0;
+      row.spool = u;
+      row.step = d.plan_step;
+      row.phase = static_cast<int>(sim_faults ? NodePhase::kSafe : NodePhase::kRunning);
+      row.valve = static_cast<int>(sim_faults ? cia408::ValveState::kDisabled : cia408::ValveState::kActive);
+      row.faults = sim_faults;
       row.safe_confirmed = -1;
       row.e = sim_plant.state().position() - r.x;
       row.rho = d.rho;
       row.z1 = d.z1;
       row.z2 = d.z2;
       row.z3 = d.z3;
+      plan_ended = excitation && (sim_faults != 0 || plan_done(controller, ts));
     }
     telemetry.push(row);
   }
@@ -420,8 +477,14 @@ int main(int argc, char** argv) {
     }
     confirmed = node->safe_confirmed();
   }
+  const NodeFaultMask latched = node ? node->faults() : sim_faults;
   std::printf("ehservo-rt: %s after %zu periods%s%s%s\n",
-              stopped_by_signal ? "stopped by signal" : (node && node->escalated() ? "escalated" : "done"), k,
+              stopped_by_signal ? "stopped by signal"
+                                : (node && node->escalated() ? "escalated"
+                                                             : (plan_ended && !latched
+                                                                    ? "excitation plan done"
+                                                                    : "done")),
+              k,
               node && confirmed ? ", the valve reports its safe state (" : "",
               node && confirmed ? cia408::name(node->confirmed_state()) : "", node && confirmed ? ")" : "");
   if (!confirmed) {
@@ -444,9 +507,12 @@ int main(int argc, char** argv) {
                 name(node->phase()), ull(c.received), ull(c.sent), ull(c.dropped), ull(stats.tx_busy),
                 ull(stats.read_limit_hits), ull(c.malformed), ull(c.unknown), ull(c.error_frames), ull(c.bus_errors),
                 ull(c.discarded), ull(c.device_emcy), ull(stats.bus_errors), ull(c.emcy_sent), ull(c.faults));
-    for (int i = 0; i < kNodeFaultCount; ++i) {
-      if (!(node->faults() & fault_bit(i))) continue;
-      std::printf("fault latched: %s (EMCY 0x%04X)", kNodeFaults[i].name, kNodeFaults[i].emcy_code);
+  }
+  for (int i = 0; i < kNodeFaultCount; ++i) {
+    if (!(latched & fault_bit(i))) continue;
+    std::printf("fault latched: %s (EMCY 0x%04X)", kNodeFaults[i].name, kNodeFaults[i].emcy_code);
+    if (node) {
+      const NodeCounters& c = node->counters();
       if (i >= kFaultDeviceEmcy && i < kFaultDeviceEmcy + kNodeDeviceCount)
         std::printf(": the device sent EMCY 0x%04X", c.device_emcy_code[i - kFaultDeviceEmcy]);
       if (i >= kFaultConfiguration && i < kFaultConfiguration + kNodeDeviceCount) {
@@ -462,8 +528,8 @@ int main(int argc, char** argv) {
           std::printf("not configured within bus.boot_time_s = %g s (it never answered, or kept rebooting)",
                       rig.can.bus.boot_time_s);
       }
-      std::printf("\n");
     }
+    std::printf("\n");
   }
   const std::string telemetry_error = telemetry.close();
   if (!telemetry_error.empty())
@@ -474,6 +540,6 @@ int main(int argc, char** argv) {
                 static_cast<unsigned long long>(telemetry.dropped()));
   if (!confirmed) return kExitNotConfirmed;  // first: a valve that may still be open outranks everything
   if (!telemetry_error.empty()) return kExitRuntimeError;
-  if (node && node->counters().faults > 0) return kExitFaulted;
+  if ((node && node->counters().faults > 0) || sim_faults) return kExitFaulted;
   return 0;
 }

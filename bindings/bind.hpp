@@ -8,6 +8,7 @@
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
+#include "ehservo/config/excitation_file.hpp"
 #include "ehservo/config/rig_file.hpp"
 #include "ehservo/config/scenario_file.hpp"
 

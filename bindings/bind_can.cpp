@@ -64,6 +64,15 @@ void bind_can(py::module_& m) {
   py::class_<ControllerNode>(m, "ControllerNode",
                              "The controller as a CANopen NMT master and SYNC producer (can/controller_node.hpp).")
       .def(py::init(&make_controller_node), py::arg("rig"))
+      .def(py::init(&make_excitation_node), py::arg("rig"), py::arg("excitation"),
+           "The node of an excitation run: the plan as its controller, its envelope enforced.")
+      .def_property_readonly(
+          "excitation_finished",
+          [](const ControllerNode& n) {
+            const ExcitationCommand* e = n.controller().get_if<ExcitationCommand>();
+            return e != nullptr && n.phase() == NodePhase::kRunning && e->finished(n.sample().t_run);
+          },
+          "An excitation node running past its plan's last step (the hold alone): time to stop().")
       .def("start", &ControllerNode::start, py::arg("t_s"),
            "Arms every timer at t_s and begins from boot-up, once (a later start does nothing); latched faults stay "
            "latched.")
@@ -189,6 +198,7 @@ void bind_can(py::module_& m) {
         d["p2_pa"] = s.measurement.p2_pa;
         d["u"] = s.u;
         d["spool_actual"] = s.spool_actual;
+        d["plan_step"] = n.diagnostics().plan_step;
         d["valve"] = cia408::name(s.valve);
         return d;
       });

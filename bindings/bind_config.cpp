@@ -139,6 +139,61 @@ void bind_config(py::module_& m) {
       },
       py::arg("path"), py::arg("scenario_overrides") = ConfigOverrides{},
       "Loads and validates a rig file and its scenario. Raises ConfigError listing every problem.");
+
+  py::class_<ExcitationConfig>(m, "ExcitationConfig",
+                               "A validated excitation plan (config/excitation_file.hpp): its steps and the safety "
+                               "envelope the node enforces.")
+      .def_readonly("source", &ExcitationConfig::source)
+      .def_readonly("name", &ExcitationConfig::name)
+      .def_readonly("description", &ExcitationConfig::description)
+      .def_property_readonly("duration_s", [](const ExcitationConfig& c) { return c.plan.duration_s(); },
+                             "Every step's length, summed: how long the plan runs once the node is running.")
+      .def_property_readonly(
+          "steps",
+          [](const ExcitationConfig& c) {
+            py::list steps;
+            const char* kinds[] = {"direction_check", "open", "closed"};
+            const char* signals[] = {"multisine", "prbs", "chirp"};
+            for (int i = 0; i < c.plan.step_count; ++i) {
+              const ExcitationStep& s = c.plan.steps[i];
+              py::dict d;
+              d["loop"] = kinds[static_cast<int>(s.kind)];
+              d["duration_s"] = s.duration_s();
+              if (s.kind != ExcitationStepKind::kDirectionCheck) {
+                d["signal"] = signals[static_cast<int>(s.signal.kind)];
+                d["band_hz"] = py::make_tuple(s.signal.band_low_hz, s.signal.band_high_hz);
+              }
+              steps.append(d);
+            }
+            return steps;
+          },
+          "The steps in order: loop (direction_check, open, closed), duration_s, and the signal and band.")
+      .def_property_readonly(
+          "envelope",
+          [](const ExcitationConfig& c) {
+            const SafetyEnvelope& e = c.envelope;
+            py::dict d;
+            d["position_min_m"] = e.position_min_m;
+            d["position_max_m"] = e.position_max_m;
+            d["velocity_max_m_s"] = e.velocity_max_m_s;
+            d["pressure_min_pa"] = e.pressure_min_pa;
+            d["pressure_max_pa"] = e.pressure_max_pa;
+            d["command_max"] = e.command_max;
+            d["command_rate_max_per_s"] = e.command_rate_max_per_s;
+            return d;
+          },
+          "The envelope as the node enforces it (the window is the end stops less the margin).");
+
+  m.def(
+      "load_excitation",
+      [](const std::string& path, const RigConfig& rig, const ConfigOverrides& overrides) {
+        ExcitationLoadResult r = load_excitation_file(path, rig, overrides);
+        if (!r.issues.empty()) raise_config_error(r.issues);
+        return *r.config;
+      },
+      py::arg("path"), py::arg("rig"), py::arg("overrides") = ConfigOverrides{},
+      "Loads an excitation plan and checks it against the rig it runs on. Raises ConfigError listing every "
+      "problem.");
 }
 
 }  // namespace ehservo::python

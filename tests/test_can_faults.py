@@ -42,7 +42,10 @@ EMCY_CLASS = {"heartbeat": (0x8130, 0x11), "stale": (0x8250, 0x11), "not_operati
               "enable_timeout": (0xFF03, 0x81), "transport": (0x8110, 0x11), "command_not_finite": (0x6100, 0x01),
               "stall": (0x8110, 0x11), "spool_following": (0xFF04, 0x21), "position_following": (0xFF05, 0x81),
               "configuration": (0xFF06, 0x81), "safe_state_not_confirmed": (0xFF07, 0x21),
-              "valve_uncommanded": (0xFF02, 0x21)}
+              "valve_uncommanded": (0xFF02, 0x21), "envelope_position": (0xFF08, 0x81),
+              "envelope_velocity": (0xFF09, 0x81), "envelope_p1": (0xFF0A, 0x81), "envelope_p2": (0xFF0B, 0x81),
+              "envelope_command": (0xFF0C, 0x81), "envelope_command_rate": (0xFF0D, 0x81),
+              "direction_check": (0xFF0E, 0x81)}
 DEVICE_OF = {"valve": "valve", "position": "position_sensor", "p1": "pressure_p1", "p2": "pressure_p2"}
 # A run without faults: the valve confirmed DISABLED (step 1 of controller_node.hpp's start-up), the devices
 # configured, running from RUNNING_FROM after the valve's walk.

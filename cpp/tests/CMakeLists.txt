@@ -67,10 +67,11 @@ ehservo_add_test(ehservo_unit_tests
     test_spsc_ring.cpp
     test_sdo_client.cpp
     test_can_node_parts.cpp
+    test_excitation.cpp
   LIBS ehservo::ehservo Threads::Threads)
 
 ehservo_add_test(ehservo_config_tests
-  SOURCES test_config.cpp test_controller_node.cpp
+  SOURCES test_config.cpp test_controller_node.cpp test_excitation_file.cpp
   LIBS ehservo::config ehservo_testing)
 
 # EIGEN_RUNTIME_NO_MALLOC for the whole executable, so every Eigen

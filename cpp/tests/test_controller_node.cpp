@@ -16,6 +16,7 @@
 #include "ehservo/can/canopen.hpp"
 #include "ehservo/can/cia408_valve.hpp"
 #include "ehservo/can/sdo_client.hpp"
+#include "ehservo/config/excitation_file.hpp"
 #include "ehservo/config/rig_file.hpp"
 #include "ehservo/control/pid.hpp"
 #include "ehservo_testing/canopen_devices.hpp"
@@ -1078,4 +1079,160 @@ TEST_CASE("ControllerNode: the start-up's SDO requests stay within the bus's bud
   }
   REQUIRE(node.phase() == NodePhase::kRunning);
   for (int d = 0; d < kNodeDeviceCount; ++d) CHECK(asked[d] >= 2);  // in turn: each asked within the first ticks
+}
+
+// -- a commissioning run: the excitation plan as the controller, its envelope enforced ---------------
+
+namespace {
+
+ExcitationConfig shipped_plan(const RigConfig& rig) {
+  ExcitationLoadResult r = load_excitation_file(std::string(EHSERVO_CONFIG_DIR) + "/rig/excitation.toml", rig);
+  REQUIRE(r.config.has_value());
+  return std::move(*r.config);
+}
+
+// u ramps up by 0.5 an update to `first`, then is `then` from update `n` on.
+struct JumpOnUpdate {
+  int n;
+  double first, then;
+  int calls = 0;
+  ControllerDiagnostics diag;
+  void reset() noexcept { calls = 0; }
+  Scalar update(Scalar, const Reference&, const Measurement&) noexcept {
+    return ++calls >= n ? then : std::min(first, 0.5 * calls);
+  }
+  const ControllerDiagnostics& diagnostics() const noexcept { return diag; }
+};
+
+// The tick just sent latched `fault` alone, with `value` (float32) as its EMCY's detail, and sent the
+// safe state instead of any command; nothing but the safe state follows, and the valve confirms it.
+template <class Node>
+void check_latched_in_this_tick(Drive<Node>& d, const NodeFrames& out, int fault, float value) {
+  const int tick = d.k - 1;
+  CHECK(d.node.faults() == fault_bit(fault));
+  CHECK(d.node.phase() == NodePhase::kSafe);
+  const CanFrame* rpdo = find(out, static_cast<std::uint32_t>(d.peers.map.valve.rpdo_cob_id));
+  REQUIRE(rpdo != nullptr);
+  CHECK(canopen::get_u16(*rpdo, 0) == cia408::kCommandDisabled);
+  CHECK(canopen::get_i16(*rpdo, 2) == 0);
+  const CanFrame* emcy = find(out, canopen::emcy_cob_id(static_cast<std::uint8_t>(d.peers.map.bus.controller_node_id)));
+  REQUIRE(emcy != nullptr);
+  CHECK(canopen::get_u16(*emcy, 0) == kNodeFaults[fault].emcy_code);
+  CHECK(emcy->data[3] == fault);
+  CHECK(canopen::get_real32(*emcy, 4) == value);
+  d.until([&] { return d.k > tick + 200; });
+  for (const auto& [k, w] : d.words)
+    if (k >= tick) CHECK(w == cia408::kCommandDisabled);
+  CHECK(d.node.safe_confirmed());
+}
+
+}  // namespace
+
+TEST_CASE("ControllerNode, excitation: each envelope limit of a sample latches in the tick that acts on it") {
+  const RigConfig rig = load_rig();
+  const ExcitationConfig plan = shipped_plan(rig);  // window ±80 mm, 0.25 m/s, each pressure in [1e5, 7.9e6] Pa
+  struct Case {
+    const char* name;
+    int fault;
+    double Peers::*value;
+    double inside, breach;
+  };
+  const Case cases[] = {{"above the window", kFaultEnvelopePosition, &Peers::x, 0.0799, 0.0801},
+                        {"below the window", kFaultEnvelopePosition, &Peers::x, -0.0799, -0.0801},
+                        {"faster than the cap", kFaultEnvelopeVelocity, &Peers::v, -0.249, -0.251},
+                        {"p1 below the floor", kFaultEnvelopeP1, &Peers::p1, 1.01e5, 0.99e5},
+                        {"p1 above the ceiling", kFaultEnvelopeP1, &Peers::p1, 7.89e6, 7.91e6},
+                        {"p2 below the floor", kFaultEnvelopeP2, &Peers::p2, 1.01e5, 0.99e5},
+                        {"p2 above the ceiling", kFaultEnvelopeP2, &Peers::p2, 7.89e6, 7.91e6}};
+  for (const Case& c : cases) {
+    CAPTURE(c.name);
+    Peers peers(rig.can);
+    ControllerNode<AnyController> node = make_excitation_node(rig, plan);
+    Drive<ControllerNode<AnyController>> d(node, peers, 0);
+    d.start_until_running();
+    REQUIRE(node.phase() == NodePhase::kRunning);
+    d.until([&] { return node.sample().t_run >= 0.1; });  // the direction check's first pause: u = 0
+    peers.*c.value = c.inside;
+    d.tick();  // its SYNC: answered with the samples just inside
+    d.tick();  // acted on
+    REQUIRE(node.faults() == 0);
+    peers.*c.value = c.breach;
+    d.tick();  // answered with the breaching samples: nothing latched yet
+    CHECK(node.faults() == 0);
+    const NodeFrames out = d.tick();  // the tick that acts on them
+    check_latched_in_this_tick(d, out, c.fault, static_cast<float>(c.breach));
+  }
+}
+
+TEST_CASE("ControllerNode, excitation: a command beyond the envelope's amplitude or rate latches in its own tick") {
+  const RigConfig rig = load_rig();
+  const ExcitationConfig plan = shipped_plan(rig);  // |u| ≤ 3, |Δu| ≤ 600/s · 1 ms = 0.6 a period
+  struct Case {
+    const char* name;
+    double first, then;
+    int fault;  // −1: at the limits exactly, none
+    float detail;
+  };
+  const Case cases[] = {{"amplitude", 2.9, 3.01, kFaultEnvelopeCommand, 3.01f},
+                        {"rate", 1.0, 1.61, kFaultEnvelopeCommandRate, static_cast<float>((1.61 - 1.0) / 1e-3)},
+                        {"both limits met exactly", 2.4, 3.0, -1, 0}};
+  for (const Case& c : cases) {
+    CAPTURE(c.name);
+    Peers peers(rig.can);
+    ControllerNode<JumpOnUpdate> node(rig.can, rig.scenario.trajectory, JumpOnUpdate{10, c.first, c.then, 0, {}},
+                                      plan.envelope);
+    Drive<ControllerNode<JumpOnUpdate>> d(node, peers, 0);
+    d.start_until_running();  // update 1
+    REQUIRE(node.phase() == NodePhase::kRunning);
+    for (int update = 2; update < 10; ++update) d.tick();
+    REQUIRE(node.faults() == 0);
+    const NodeFrames out = d.tick();  // update 10: `then`
+    if (c.fault < 0) {
+      CHECK(node.faults() == 0);
+      CHECK(node.sample().u == c.then);
+      continue;
+    }
+    check_latched_in_this_tick(d, out, c.fault, c.detail);
+  }
+}
+
+TEST_CASE("ControllerNode, excitation: a plant that does not answer the direction check's pulse latches at the judging tick") {
+  const RigConfig rig = load_rig();
+  const ExcitationConfig plan = shipped_plan(rig);  // pause 0.2 s, pulse 0.1 s, pause 0.2 s: judged at 0.5 s
+  Peers peers(rig.can);  // the piston stays where it is
+  ControllerNode<AnyController> node = make_excitation_node(rig, plan);
+  Drive<ControllerNode<AnyController>> d(node, peers, 0);
+  d.start_until_running();
+  const int judged = d.until([&] { return node.faults() != 0; }) - 1;
+  CHECK(node.sample().t_run == doctest::Approx(0.5));
+  CHECK(node.faults() == fault_bit(kFaultDirectionCheck));
+  d.until([&] { return d.k > judged + 50; });
+  for (const auto& [k, w] : d.words)
+    if (k >= judged) CHECK(w == cia408::kCommandDisabled);
+}
+
+TEST_CASE("ControllerNode, excitation: the shipped plan runs to its end on a plant that answers it, within the envelope") {
+  const RigConfig rig = load_rig();
+  const ExcitationConfig plan = shipped_plan(rig);
+  Peers peers(rig.can);
+  ControllerNode<AnyController> node = make_excitation_node(rig, plan);
+  Drive<ControllerNode<AnyController>> d(node, peers, 0);
+  d.start_until_running();
+  const double h = rig.can.bus.sync_period_s;
+  double u_max = 0;
+  int last_step = 0;
+  while (node.phase() == NodePhase::kRunning && node.sample().t_run < plan.plan.duration_s() + 0.1) {
+    // An integrating cylinder, 0.08 m/s per unit of u, moved by the command sent with this SYNC.
+    peers.v = 0.08 * node.sample().u;
+    peers.x += h * peers.v;
+    u_max = std::max(u_max, std::abs(node.sample().u));
+    last_step = std::max(last_step, node.diagnostics().plan_step);
+    d.tick();
+  }
+  CHECK(node.faults() == 0);
+  CHECK(node.phase() == NodePhase::kRunning);
+  CHECK(last_step == 2);
+  CHECK(node.diagnostics().plan_step == -1);  // the hold alone after the last step
+  CHECK(node.controller().get_if<ExcitationCommand>()->finished(node.sample().t_run));
+  CHECK(u_max <= plan.envelope.command_max);
 }

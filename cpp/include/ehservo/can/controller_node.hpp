@@ -42,6 +42,10 @@
 //   5. kRunning, from the tick the valve reports HOLD in answer and every
 //      device's TPDO answered the last SYNC, after the last (re)configuration:
 //      ACTIVE with the controller's u, computed from those samples, every tick.
+//      A commissioning run's SafetyEnvelope is checked in every running tick,
+//      on those samples before the controller acts on them and on its u
+//      before it is sent; a check of the plant the controller itself failed
+//      (the excitation's direction check) latches as well.
 // So every tick from the first SYNC on carries a valve RPDO at its phase's
 // level, and ACTIVE only while running.
 //
@@ -80,6 +84,7 @@
 #include "ehservo/can/device_supervision.hpp"
 #include "ehservo/can/node_faults.hpp"
 #include "ehservo/can/safe_state_supervision.hpp"
+#include "ehservo/can/safety_envelope.hpp"
 #include "ehservo/can/sdo_client.hpp"
 #include "ehservo/can/valve_state_walk.hpp"
 #include "ehservo/control/controller_diagnostics.hpp"
@@ -146,10 +151,12 @@ using NodeFrames = FrameList<kNodeFramesCapacity>;
 template <class Controller>
 class ControllerNode {
  public:
-  // The network as a plain struct, the trajectory to follow, the controller.
+  // The network as a plain struct, the trajectory to follow, the controller,
+  // and the envelope a commissioning run stays within (none by default).
   // Allocates nothing, here or later.
-  ControllerNode(const CanMap& map, const TrajectoryParams& trajectory, Controller controller) noexcept
-      : map_(map), trajectory_(trajectory), controller_(std::move(controller)) {
+  ControllerNode(const CanMap& map, const TrajectoryParams& trajectory, Controller controller,
+                 const SafetyEnvelope& envelope = {}) noexcept
+      : map_(map), trajectory_(trajectory), controller_(std::move(controller)), envelope_(envelope) {
     const Scalar half = 0.5 * map_.bus.sync_period_s;  // timeouts at whole periods (expired())
     for (int d = 0; d < kNodeDeviceCount; ++d) {
       node_ids_[d] = static_cast<std::uint8_t>(device(d).node_id);
@@ -362,6 +369,7 @@ class ControllerNode {
   const ConfigFailure& configuration_failure(int d) const noexcept { return startup_[d].failure(); }
   const DeviceStartup& device_startup(int d) const noexcept { return startup_[d]; }
   const ControllerDiagnostics& diagnostics() const noexcept { return controller_.diagnostics(); }
+  const Controller& controller() const noexcept { return controller_; }
 
  private:
   struct ValveCommand {
@@ -587,12 +595,19 @@ class ControllerNode {
     const SupervisionParams& s = map_.supervision;
     follow(!(std::abs(y_.position_m - r.x) <= s.position_following_band_m), t, position_off_since_,
            s.position_following_time_s, kFaultPositionFollowing);
+    breach(envelope_.measurement(y_));  // the samples first: a breach keeps the controller from acting on them
     const Scalar u = faults_.any() ? 0 : controller_.update(tr, r, y_);
+    if (const std::uint32_t failure = controller_.diagnostics().check_failure) latch(kFaultDirectionCheck, failure);
     sample_.t_run = tr;
     sample_.reference = r;
     sample_.measurement = y_;
     if (!std::isfinite(u)) latch(kFaultCommandNotFinite);
+    if (!faults_.any()) breach(envelope_.command(u, u_sent_, map_.bus.sync_period_s));
     return ValveCommand{cia408::kCommandActive, u};
+  }
+
+  void breach(const SafetyEnvelope::Breach& b) noexcept {
+    if (b.fault >= 0) latch(b.fault, SafetyEnvelope::detail(b.value));
   }
 
   // Running, the valve must report ACTIVE; but the status answering the
@@ -684,7 +699,7 @@ class ControllerNode {
     canopen::put_u16(f, 0, c.word);
     canopen::put_i16(f, 2, counts);
     setpoint_ = cia408::spool_value(counts, map_.valve.full_scale_command);
-    sample_.u = c.word == cia408::kCommandActive ? c.u : 0;
+    sample_.u = u_sent_ = c.word == cia408::kCommandActive ? c.u : 0;
     sample_.valve = valve_;
     send(out, f);
   }
@@ -702,6 +717,7 @@ class ControllerNode {
   std::uint8_t node_ids_[kNodeDeviceCount] = {};
   TrajectoryParams trajectory_;
   Controller controller_;
+  SafetyEnvelope envelope_;
   TrajectoryApproach approach_;
   DeviceStartup startup_[kNodeDeviceCount];
   DeviceSupervision supervision_[kNodeDeviceCount];
@@ -724,6 +740,7 @@ class ControllerNode {
   std::uint64_t running_since_sync_ = 0;  // the SYNC of the first running tick
   Scalar last_heartbeat_sent_ = 0;
   Scalar setpoint_ = 0;           // the spool setpoint of the last valve RPDO, in units of u
+  Scalar u_sent_ = 0;             // the u of the last valve RPDO (0 unless ACTIVE): the envelope's rate from it
   Scalar spool_off_since_ = kNever;
   Scalar position_off_since_ = kNever;
   cia408::ValveState valve_ = cia408::ValveState::kNotReady;

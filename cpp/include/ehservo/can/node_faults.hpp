@@ -43,9 +43,19 @@ enum NodeFault : int {
   // NMT Stop to the valve). Detail: the periods waited.
   kFaultSafeStateNotConfirmed = kFaultConfiguration + 4,
   kFaultValveUncommanded,  // starting up, the valve reports a state above the one commanded, in answer to it
+  // The safety envelope of a commissioning run (safety_envelope.hpp), each
+  // breach with the breaching value (float32 bits) as its detail.
+  kFaultEnvelopePosition,     // the piston outside the soft window
+  kFaultEnvelopeVelocity,     // |velocity| above the cap
+  kFaultEnvelopeP1,           // p1 below the cavitation floor or above the ceiling
+  kFaultEnvelopeP2,
+  kFaultEnvelopeCommand,      // |u| above the command limit
+  kFaultEnvelopeCommandRate,  // |Δu|/T above the rate limit
+  kFaultDirectionCheck,       // the plant answered a pulse the wrong way, or not at all (detail: DirectionCheckFailure)
   kNodeFaultCount
 };
 using NodeFaultMask = std::uint64_t;
+static_assert(kNodeFaultCount <= 64, "every fault needs its bit of NodeFaultMask");
 inline constexpr NodeFaultMask fault_bit(int fault) noexcept { return NodeFaultMask{1} << fault; }
 
 struct NodeFaultInfo {
@@ -100,6 +110,13 @@ inline constexpr NodeFaultInfo kNodeFaults[kNodeFaultCount] = {
     {"configuration_p2", 0xFF06, detail::kRegVendor},
     {"safe_state_not_confirmed", 0xFF07, detail::kRegProfile},  // manufacturer: the valve disobeyed, escalated
     {"valve_uncommanded", 0xFF02, detail::kRegProfile},  // manufacturer: the valve's CiA 408 state
+    {"envelope_position", 0xFF08, detail::kRegVendor},  // manufacturer: the commissioning envelope
+    {"envelope_velocity", 0xFF09, detail::kRegVendor},
+    {"envelope_p1", 0xFF0A, detail::kRegVendor},
+    {"envelope_p2", 0xFF0B, detail::kRegVendor},
+    {"envelope_command", 0xFF0C, detail::kRegVendor},
+    {"envelope_command_rate", 0xFF0D, detail::kRegVendor},
+    {"direction_check", 0xFF0E, detail::kRegVendor},
 };
 
 // The latched faults. Each latches once, with the detail its EMCY carries

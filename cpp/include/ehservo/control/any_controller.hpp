@@ -1,5 +1,5 @@
 // The closed set of controllers as one type: what a scenario or a rig file
-// can name. It has the interface every controller has (reset, update,
+// can name, and the excitation plan of a commissioning run. It has the interface every controller has (reset, update,
 // diagnostics, period_s), so the CAN node and the real-time loop take it
 // like any concrete controller. The simulator instead visits it once per run
 // (visit()), so each closed loop is a concrete, inlined one.
@@ -12,6 +12,7 @@
 #include "ehservo/control/arc_eso_nn.hpp"
 #include "ehservo/control/controller_diagnostics.hpp"
 #include "ehservo/control/cylinder_model.hpp"
+#include "ehservo/control/excitation_command.hpp"
 #include "ehservo/control/pid.hpp"
 #include "ehservo/control/ppnarc.hpp"
 #include "ehservo/control/reference_trajectory.hpp"
@@ -20,7 +21,7 @@ namespace ehservo {
 
 class AnyController {
  public:
-  using Variant = std::variant<Ppnarc, ArcEsoNn, Pid>;
+  using Variant = std::variant<Ppnarc, ArcEsoNn, Pid, ExcitationCommand>;
 
   template <class C, class = std::enable_if_t<std::is_constructible_v<Variant, C&&>>>
   AnyController(C&& controller) noexcept : v_(std::forward<C>(controller)) {}  // NOLINT: implicit on purpose
@@ -28,6 +29,10 @@ class AnyController {
   // The held controller if it is a C, else null.
   template <class C>
   C* get_if() noexcept {
+    return std::get_if<C>(&v_);
+  }
+  template <class C>
+  const C* get_if() const noexcept {
     return std::get_if<C>(&v_);
   }
 

@@ -25,6 +25,10 @@ struct ControllerDiagnostics {
   Scalar disturbance = kNone;  // x̂4 of the ESO, m/s³
   ParameterVector theta_hat = ParameterVector::Constant(kNone);
   std::uint64_t funnel_clips = 0;  // barrier samples held at the clip
+  std::int32_t plan_step = -1;     // the excitation plan's step (excitation_command.hpp); −1: none
+  // A check of the plant the controller made failed (the excitation's
+  // direction check, DirectionCheckFailure): the node latches direction_check.
+  std::uint32_t check_failure = 0;
 };
 
 }  // namespace ehservo
