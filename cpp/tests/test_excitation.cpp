@@ -90,6 +90,9 @@ TEST_CASE("ExcitationSignal: a multisine has its lines in the band, a peak of it
     }
     return (c * c + q * q) / (2000.0 * 2000.0);
   };
+  double square = 0;  // the crest factor, peak / RMS: 2.5 (the header's comment)
+  for (int k = 0; k < 2000; ++k) square += sym.value(k * kT) * sym.value(k * kT);
+  CHECK(1.0 / std::sqrt(square / 2000) == doctest::Approx(2.53).epsilon(0.01));
   CHECK(power(0.5) > 1e-3);
   CHECK(power(40.0) > 1e-3);
   CHECK(power(45.0) < 1e-6 * power(0.5) + 1e-8);
@@ -248,6 +251,20 @@ TEST_CASE("ExcitationCommand: the direction check judges each pulse against the 
     failure |= c.diagnostics().check_failure;
   }
   CHECK(failure == kDirectionCheckPassed);
+}
+
+TEST_CASE("ExcitationCommand: the command stays inside the envelope's limits, a pulse ramped at the rate limit") {
+  ExcitationPlanParams p = plan_with_check(ExcitationStepKind::kClosedLoop);
+  p.command_max = 0.15;              // below the pulse's 0.2
+  p.command_rate_max_per_s = 50;     // 0.05 a period
+  ExcitationCommand c(p, kT);
+  const IntegratorRun r = run(c, 0.08, 0.0, 0.3);
+  CHECK(r.u[199] == 0.0);
+  CHECK(r.u[200] == doctest::Approx(0.05));
+  CHECK(r.u[201] == doctest::Approx(0.10));
+  CHECK(r.u[202] == doctest::Approx(0.15));
+  CHECK(r.u[220] == doctest::Approx(0.15));
+  CHECK(r.u[250] == doctest::Approx(0.10));  // the pulse's end, ramped down
 }
 
 TEST_CASE("ExcitationCommand: an open-loop step is the signal alone, rate-limited") {

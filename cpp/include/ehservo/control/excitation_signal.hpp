@@ -5,10 +5,11 @@
 // sees a step at either end. Set up once from plain data; value(t) then
 // allocates nothing and never throws.
 //
-//   multisine: Σ_k sin(2π·f_k·t + φ_k) over harmonics f_k = n_k·f_lo spread
-//              logarithmically across the band (period 1/f_lo), Schroeder
-//              phases φ_k = −π·k(k−1)/N for a low crest factor, scaled to a
-//              peak of 1 over its period;
+//   multisine: Σ_k sin(2π·f_k·t) over harmonics f_k = n_k·f_lo spread
+//              logarithmically across the band (period 1/f_lo), scaled to a
+//              peak of 1 over its period. Every line starts at 0 with the
+//              fade; the crest factor is 2.5 for 16 lines in [0.5, 40] Hz
+//              (Schroeder's phases, made for consecutive harmonics, give 2.7);
 //   prbs:      ±1 from a maximal-length shift register clocked every
 //              clock_periods periods, Tc = clock_periods·T ≤ 0.443/f_hi (the
 //              sinc² spectrum's −3 dB point at f_hi), its length 2ⁿ − 1 clocks
@@ -94,7 +95,7 @@ class ExcitationSignal {
     switch (p_.kind) {
       case ExcitationKind::kMultisine: {
         Scalar s = 0;
-        for (int k = 0; k < lines_; ++k) s += std::sin(2 * kPi * frequency_hz_[k] * t + phase_[k]);
+        for (int k = 0; k < lines_; ++k) s += std::sin(2 * kPi * frequency_hz_[k] * t);
         return s * peak_scale_;
       }
       case ExcitationKind::kPrbs: {
@@ -121,10 +122,7 @@ class ExcitationSignal {
       harmonic_[lines_++] = n;
       previous = n;
     }
-    for (int k = 0; k < lines_; ++k) {
-      frequency_hz_[k] = harmonic_[k] * p_.band_low_hz;
-      phase_[k] = -kPi * (k + 1) * k / lines_;  // Schroeder: k(k−1) for k = 1 … N
-    }
+    for (int k = 0; k < lines_; ++k) frequency_hz_[k] = harmonic_[k] * p_.band_low_hz;
     // The peak over one period 1/f_lo, sampled at a tenth of the highest line's period or finer.
     const Scalar span = 1 / p_.band_low_hz, dt = std::min(period_s_, 0.1 / frequency_hz_[lines_ - 1]);
     Scalar peak = 0;
@@ -167,7 +165,6 @@ class ExcitationSignal {
   int lines_ = 0;
   std::array<int, kMaxLines> harmonic_{};
   std::array<Scalar, kMaxLines> frequency_hz_{};
-  std::array<Scalar, kMaxLines> phase_{};
   Scalar peak_scale_ = 1;
   // prbs
   int clock_periods_ = 1;
