@@ -82,7 +82,9 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
                    read_failures: Iterable[float] = (), stalls: Iterable[tuple[float, int]] = (),
                    scenario_overrides: Sequence[tuple[str, str]] = (),
                    start_position_m: Optional[float] = None, stop_s: Optional[float] = None,
-                   restarts: Iterable[tuple[float, float]] = ()) -> dict:
+                   restarts: Iterable[tuple[float, float]] = (),
+                   excitation: Optional[str | Path] = None,
+                   excitation_overrides: Sequence[tuple[str, str]] = ()) -> dict:
     """Runs the controller node against the simulated rig for `duration_s` (whole SYNC periods).
 
     faults: fault specs for the rig (``ehservo.rig.parse_fault`` strings or FaultSpecs);
@@ -98,10 +100,14 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
     periods ahead, as after a loop that did not run for them (the rig, lock-step with SYNC, saw
     none of them; the node's t is rig time plus every stall so far);
     restarts: (kill s, restart s) pairs: the node is killed before the tick at kill s (no stop, no frame
-    more) and a new one starts at the tick at restart s, as after a SIGKILL and a new process.
+    more) and a new one starts at the tick at restart s, as after a SIGKILL and a new process;
+    excitation: an excitation plan (firmware_config/rig/excitation.toml) the node runs instead of the rig's
+    controller, its envelope enforced (``ehservo-rt --excite``); ``step`` then says the plan's step;
+    excitation_overrides: (dotted key, TOML value) pairs for the plan (``load_excitation``).
 
-    Returns numpy arrays per tick — t, t_run, x1d, x1, e = x1 − x1d (all as the node saw
-    them: x1 is the position it used, from the previous SYNC), u, phase, valve (the valve
+    Returns numpy arrays per tick — t, t_run, x1d, x1, e = x1 − x1d, x2, p1, p2, spool (the valve's
+    actual spool) (all as the node saw them: x1 is the position it used, from the previous SYNC), u,
+    step (the excitation plan's step, −1 none), phase, valve (the valve
     state the node decoded), control_word and setpoint_counts of the valve RPDO it sent
     (−1 if none), emcy_sent, safe_confirmed (after each tick's receive) — the per-tick lists samples, faults_trace, counters_trace,
     emcy (k, t, error code, fault bit, error register, detail of every EMCY the node sent), the node's final
@@ -124,7 +130,13 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
     channel = f"ehservo-can-loop-{os.getpid()}-{next(_channels)}"
     controller_bus = can.Bus(interface="virtual", channel=channel)
     rig_bus = can.Bus(interface="virtual", channel=channel)
-    node = _core.ControllerNode(rig_config)
+    plan = None if excitation is None else _core.load_excitation(str(excitation), rig_config,
+                                                                 list(excitation_overrides))
+
+    def new_node() -> _core.ControllerNode:
+        return _core.ControllerNode(rig_config) if plan is None else _core.ControllerNode(rig_config, plan)
+
+    node = new_node()
     node_counters_zero = node.counters
     samples, faults_trace, counters_trace, phases, valves = [], [], [], [], []
     control_words = np.full(ticks, -1, dtype=np.int64)
@@ -159,7 +171,7 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
                 if node is None and k == restart_tick:
                     while controller_bus.recv(timeout=0) is not None:  # a new process's socket: nothing from before
                         pass
-                    node = _core.ControllerNode(rig_config)
+                    node = new_node()
                     nodes.append(node)
                 if node is None:
                     while controller_bus.recv(timeout=0) is not None:
@@ -226,6 +238,11 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
         "x1": x1,
         "e": x1 - x1d,
         "u": column("u"),
+        "x2": column("x2_m_s"),
+        "p1": column("p1_pa"),
+        "p2": column("p2_pa"),
+        "spool": column("spool_actual"),
+        "step": column("plan_step"),
         "phase": np.array(phases),
         "valve": np.array(valves),
         "control_word": control_words,
