@@ -36,7 +36,7 @@ _REFERENCE_STYLE = dict(color="black", linestyle="--", linewidth=1.4)
 _FUNNEL_STYLE = dict(color="tab:gray", linestyle="-", linewidth=1.0)
 
 # θ = [b/m, βe/m, βe·Ci/m, βe·kq/m] (eq. (5)) and their units.
-_THETA_LABELS = (
+THETA_LABELS = (
     (r"$\theta_1 = b/m$", r"s$^{-1}$"),
     (r"$\theta_2 = \beta_e/m$", r"Pa/kg"),
     (r"$\theta_3 = \beta_e C_i/m$", r"m$^3$/(s$\cdot$kg)"),
@@ -328,7 +328,7 @@ class CaseFigures:
         fig, axes = new_figure(2, 2, height=2.9, width=9.0)
         handles = []
         for i, ax in enumerate(axes.flat):
-            name, unit = _THETA_LABELS[i]
+            name, unit = THETA_LABELS[i]
             # scale in the unit, not as an offset text that would collide with the titles
             exponent = int(np.floor(np.log10(abs(hi[i])))) if hi[i] != 0 else 0
             if -2 <= exponent <= 3:

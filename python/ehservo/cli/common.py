@@ -7,11 +7,7 @@ Every check raises UsageError, which ``ehservo.cli.main`` reports as one line on
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
 import re
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -210,20 +206,3 @@ def plant_set_arguments(parser: argparse.ArgumentParser, seed_help: str) -> None
 
 
 # -- output --------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def staged(out_dir: Path):
-    """Yields (staging, written): a staging directory inside out_dir, whose files move into out_dir only if the
-    block completes, and the list that then holds the moved files. A failure leaves out_dir as it was."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".ehservo-staging-", dir=out_dir))
-    written: list[Path] = []
-    try:
-        yield staging, written
-        for f in sorted(staging.iterdir()):
-            target = out_dir / f.name
-            os.replace(f, target)
-            written.append(target)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)

@@ -15,7 +15,8 @@ import numpy as np
 
 import ehservo
 from ehservo import figures, paper, report
-from ehservo.cli.common import UsageError, staged
+from ehservo.cli.common import UsageError
+from ehservo.staging import staged
 from ehservo.metrics import METRIC_KEYS
 from ehservo.scenarios import toml_literal
 

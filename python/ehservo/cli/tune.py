@@ -8,7 +8,8 @@ from typing import TextIO
 
 import ehservo
 from ehservo.cli.common import (UsageError, check_controllers, check_out_dir, cluster_arguments, cluster_options,
-                                load, parse_set, plant_set, plant_set_arguments, scenario_file, shown, staged)
+                                load, parse_set, plant_set, plant_set_arguments, scenario_file, shown)
+from ehservo.staging import staged
 from ehservo.scenarios import toml_literal
 
 
