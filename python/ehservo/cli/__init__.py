@@ -37,7 +37,7 @@ from ehservo.cli.montecarlo import MAX_SAMPLES
 
 #: The sub-commands, in the order ``ehservo --help`` lists them: modules of this package. A new command is a new
 #: module and its name here.
-COMMANDS = ("reproduce", "simulate", "study", "calibrate", "montecarlo", "tune", "rig", "identify")
+COMMANDS = ("reproduce", "simulate", "study", "calibrate", "montecarlo", "tune", "rig", "identify", "commission")
 
 _modules = [importlib.import_module(f"{__name__}.{name}") for name in COMMANDS]
 
