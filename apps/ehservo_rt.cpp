@@ -406,6 +406,7 @@ int main(int argc, char** argv) {
       row.u = s.u;
       row.spool = s.spool_actual;
       row.step = d.plan_step;
+      row.fresh = s.fresh;
       row.phase = static_cast<int>(node->phase());
       row.valve = static_cast<int>(s.valve);
       row.faults = node->faults();
@@ -443,6 +444,7 @@ int main(int argc, char** argv) {
       row.u = u;
       row.spool = u;
       row.step = d.plan_step;
+      row.fresh = 1;  // the plant sampled in this period
       row.phase = static_cast<int>(sim_faults ? NodePhase::kSafe : NodePhase::kRunning);
       row.valve = static_cast<int>(sim_faults ? cia408::ValveState::kDisabled : cia408::ValveState::kActive);
       row.faults = sim_faults;

@@ -32,7 +32,8 @@ struct TelemetryRow {
   // t_run and held over the period after (in --sim, the u held then).
   double t, t_run, x1d, x1, x2, p1, p2, u, spool, e, rho, z1, z2, z3, latency_us;
   int phase, valve;
-  int step;  // the excitation plan's step (−1: none)
+  int step;   // the excitation plan's step (−1: none)
+  int fresh;  // 1: every device's sample answered the SYNC it is of (NodeSample::fresh)
   int safe_confirmed;  // the cia408::ValveState that confirmed the safe state, -1 none (not in the CSV)
   std::uint64_t faults;
 };
@@ -63,7 +64,7 @@ class TelemetryLog {
     if (!path.empty()) {
       file_ = std::fopen((path + ".partial").c_str(), "w");
       if (!file_) return path + ".partial: " + std::strerror(errno);
-      std::fprintf(file_, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,spool,step,e_m,rho_m,z1,z2,z3,"
+      std::fprintf(file_, "t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,spool,step,fresh,e_m,rho_m,z1,z2,z3,"
                           "latency_us\n");
     }
     writer_ = std::thread([this] {
@@ -138,10 +139,10 @@ class TelemetryLog {
   }
 
   void write(const TelemetryRow& r) {
-    std::fprintf(file_, "%.6f,%.6f,%s,%s,%llu,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%d,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t,
+    std::fprintf(file_, "%.6f,%.6f,%s,%s,%llu,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%.9g,%d,%d,%.9g,%.9g,%.9g,%.9g,%.9g,%.3f\n", r.t,
                  r.t_run, ehservo::name(static_cast<ehservo::NodePhase>(r.phase)),
                  ehservo::cia408::name(static_cast<ehservo::cia408::ValveState>(r.valve)),
-                 static_cast<unsigned long long>(r.faults), r.x1d, r.x1, r.x2, r.p1, r.p2, r.u, r.spool, r.step, r.e, r.rho,
+                 static_cast<unsigned long long>(r.faults), r.x1d, r.x1, r.x2, r.p1, r.p2, r.u, r.spool, r.step, r.fresh, r.e, r.rho,
                  r.z1, r.z2, r.z3, r.latency_us);
     ++written_;
   }

@@ -199,6 +199,7 @@ void bind_can(py::module_& m) {
         d["u"] = s.u;
         d["spool_actual"] = s.spool_actual;
         d["plan_step"] = n.diagnostics().plan_step;
+        d["fresh"] = s.fresh;
         d["valve"] = cia408::name(s.valve);
         return d;
       });

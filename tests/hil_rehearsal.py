@@ -21,6 +21,8 @@ the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
    telemetry error (exit 1).
 6. fault_then_stop: a fault latched while running (the rig reports a NaN pressure),
    the valve confirmed safe, then SIGTERM: exit 5.
+7. excite_slow_cylinder: `ehservo-rt --excite` runs its plan on a cylinder slow enough for the
+   25 Hz rig (tests/slow_cylinder.py) to its end; tests/test_hil_vcan.py identifies θ from the log.
 
 Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
 """
@@ -348,6 +350,33 @@ def fault_then_stop(rig: Path, results: Path, node_ids) -> dict:
             "controller_exit": rt.returncode, "controller_output": rt_out}
 
 
+def excite_slow_cylinder(results: Path) -> dict:
+    """The slow cylinder's rig and plan written into RESULTS/slow/, the rig started, then ehservo-rt --excite on
+    vcan0 until the plan ends; its telemetry is RESULTS/excite_vm.csv."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import slow_cylinder
+
+    rig, plan = slow_cylinder.write(results / "slow")
+    import ehservo._core as core
+
+    can_map = core.load_rig(str(rig)).can_map()
+    node_ids = [can_map[d]["node_id"] for d in ("valve", "position_sensor", "pressure_p1", "pressure_p2")]
+    recorder = BusRecorder(results / "bus_excite.asc")
+    rig_proc = start_rig(rig)
+    try:
+        ready = rig_ready(recorder, node_ids, 120)
+        rt = subprocess.run([EHSERVO_RT, "--config", str(rig), "--excite", str(plan), "--can", "vcan0", "--log",
+                             str(results / "excite_vm.csv")], capture_output=True, text=True, timeout=300)
+        rig_proc.send_signal(signal.SIGINT)
+        rig_proc.communicate(timeout=60)
+    finally:
+        if rig_proc.poll() is None:
+            rig_proc.kill()
+        recorder.close()
+    return {"rig_ready": ready, "controller_exit": rt.returncode, "controller_output": rt.stdout + rt.stderr,
+            "rig": str(rig), "log": str(results / "excite_vm.csv")}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rig", type=Path, required=True)
@@ -369,6 +398,7 @@ def main() -> int:
                                                  can_map["bus"]["controller_node_id"]),
         "unconfirmed_with_a_failing_log": unconfirmed_with_a_failing_log(args.rig, args.results, node_ids),
         "fault_then_stop": fault_then_stop(args.rig, args.results, node_ids),
+        "excite_slow_cylinder": excite_slow_cylinder(args.results),
         "wall_s": time.monotonic() - started,
         "in_vm": os.environ.get("VCAN_VM") == "1",
     }

@@ -160,3 +160,21 @@ def test_a_fault_with_the_valve_confirmed_safe_exits_5(rehearsal):
     out = r["controller_output"]
     assert "fault latched: implausible_p1" in out and "the valve reports its safe state" in out
     assert r["controller_exit"] == 5
+
+
+def test_an_excitation_run_over_socketcan_identifies_the_cylinder(rehearsal, tmp_path):
+    # ehservo-rt --excite against the simulated rig over vcan0, the plan run to its end, then ehservo identify
+    # on its log: θ within 10 % of the slow cylinder's, every component in the written box.
+    from ehservo import identification
+
+    r = rehearsal["excite_slow_cylinder"]
+    assert r["rig_ready"] and r["controller_exit"] == 0, r["controller_output"]
+    assert "excitation plan done" in r["controller_output"]
+    rig = Path(r["rig"])
+    result = identification.identify([Path(r["log"])], rig, tmp_path / "identified")
+    truth = np.array(ehservo._core.AsymmetricCylinder(ehservo._core.load_rig(str(rig)).scenario).theta)
+    for i in (0, 1, 3):  # θ1, θ2, θ4
+        assert result.identified[i] and abs(result.theta[i] / truth[i] - 1) < 0.10, (i, result.theta[i], truth[i])
+    assert (result.theta_min <= truth).all() and (truth <= result.theta_max).all()
+    assert (tmp_path / "identified" / "identified.toml").is_file()
+

@@ -20,7 +20,7 @@ from ehservo.scenarios import config_root
 RIG = config_root() / "rig" / "rig.toml"
 RIG_SCENARIO = RIG.parent / "scenario.toml"
 PERIOD_S = 1e-3  # the rig scenario's controller period
-HEADER = ("t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,spool,step,e_m,rho_m,z1,z2,z3,"
+HEADER = ("t_s,t_run_s,phase,valve,faults,x1d_m,x1_m,x2_m_s,p1_pa,p2_pa,u,spool,step,fresh,e_m,rho_m,z1,z2,z3,"
           "latency_us").split(",")
 # The commissioning machine stands alone: none of the paper's d1, d2. Its plant.unmodelled (a 1000 N/m spring,
 # 5000 N·s²/m² quadratic drag, 1e-12 m³/(s·Pa) external leakage per chamber) stays on.
@@ -69,7 +69,7 @@ def excitation_log(path, overrides, seed, *, seconds, rms, settle_s=0.5, fault_r
             running = k >= settle
             faults = 4 if k - settle in fault_rows else 0
             writer.writerow([f"{tk:.6f}", f"{tk:.6f}", "running" if running else "enabling", "active", faults, 0.0,
-                             *(f"{v:.9g}" for v in measured), f"{u:.9g}", f"{u:.9g}", 0 if running else -1,
+                             *(f"{v:.9g}" for v in measured), f"{u:.9g}", f"{u:.9g}", 0 if running else -1, 1,
                              *(f"{v:.9g}" for v in (measured[0], 0, 0, 0, 0)), "12.5"])
             state = plant.step(state, u, tk, PERIOD_S, 20)
     return np.asarray(plant.theta)
@@ -307,3 +307,23 @@ def test_a_failure_while_writing_leaves_the_output_as_it_was(short_log, tmp_path
     with pytest.raises(RuntimeError, match="disk full"):
         identification.identify([path], RIG, out)
     assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+
+
+def test_rows_whose_samples_came_late_are_left_out(tmp_path):
+    # ehservo-rt marks a row fresh = 0 when a device's TPDO missed its SYNC (the row holds the last sample): such a
+    # row must split the run, never enter the regression; garbage in it changes nothing.
+    log = tmp_path / "late.csv"
+    excitation_log(log, {}, 7, seconds=6.0, rms=0.3)
+    reference = identification.identify([log], RIG, tmp_path / "reference")
+    lines = log.read_text().splitlines()
+    header = lines[0].split(",")
+    fresh, x = header.index("fresh"), header.index("x1_m")
+    for i in range(1500, len(lines), 997):
+        fields = lines[i].split(",")
+        fields[fresh], fields[x] = "0", "nan"
+        lines[i] = ",".join(fields)
+    log.write_text("\n".join(lines) + "\n")
+    late = identification.identify([log], RIG, tmp_path / "late")
+    assert late.identified[1] and late.identified[3]
+    for i in (1, 3):
+        assert late.theta[i] == pytest.approx(reference.theta[i], rel=2e-3)

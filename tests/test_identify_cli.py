@@ -1,7 +1,8 @@
 """The commissioning path end to end as a user runs it: ``ehservo-rt --excite`` on the rig's simulated plant
-(--sim, the same node code), then ``ehservo identify`` on its log. The --sim plant keeps the rig scenario's
-d1 (0.5·sin(πt) m/s²), which the mechanics equation does not model: θ1 is only required inside the written
-box here; tests/test_identification.py holds it to 10 % on plants without it."""
+(--sim: the plan and its envelope against the plant in process, without the bus), then ``ehservo identify`` on
+its log. The --sim plant keeps the rig scenario's d1 (0.5·sin(πt) m/s²), which the mechanics equation does not
+model: θ1 must come out not identified (its residual is not white) with the prior box; tests/test_identification.py
+holds it to 10 % on plants without it."""
 
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ def test_ehservo_rt_excite_then_identify_gives_theta_and_a_box_that_holds_it(ide
     theta = np.array([np.nan if v is None else v for v in result["theta"]])
     for i in (1, 3):  # θ2, θ4
         assert abs(theta[i] / truth[i] - 1) < 0.10, (i, theta[i], truth[i])
+    assert result["identified"] == [False, True, True, True]
     scenario = ehservo.load_case(out / "identified.toml")
     assert (np.array(scenario.theta_min) <= truth).all() and (truth <= np.array(scenario.theta_max)).all()
     assert "θ2 = βe/m" in stdout and "wrote" in stdout

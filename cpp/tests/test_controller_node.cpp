@@ -1211,6 +1211,26 @@ TEST_CASE("ControllerNode, excitation: a plant that does not answer the directio
     if (k >= judged) CHECK(w == cia408::kCommandDisabled);
 }
 
+TEST_CASE("ControllerNode: a sample that missed its SYNC marks the running tick not fresh, the next one fresh again") {
+  const RigConfig rig = load_rig();
+  Peers peers(rig.can);
+  ControllerNode<Pid> node = pid_node(rig);
+  Drive<ControllerNode<Pid>> d(node, peers, 0);
+  d.start_until_running();
+  d.tick();
+  CHECK(node.sample().fresh);
+  const std::uint32_t p2 = static_cast<std::uint32_t>(rig.can.pressure_p2.device.tpdo_cob_id);
+  std::vector<CanFrame> kept;
+  for (const CanFrame& f : d.in)
+    if (f.id != p2) kept.push_back(f);
+  d.in = kept;  // p2's answer to this SYNC lost: the tick acts on its previous one
+  d.tick();
+  CHECK_FALSE(node.sample().fresh);
+  CHECK(node.faults() == 0);  // one late sample is within stale_sync_periods
+  d.tick();
+  CHECK(node.sample().fresh);
+}
+
 TEST_CASE("ControllerNode, excitation: the shipped plan runs to its end on a plant that answers it, within the envelope") {
   const RigConfig rig = load_rig();
   const ExcitationConfig plan = shipped_plan(rig);

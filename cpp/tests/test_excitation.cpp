@@ -267,6 +267,26 @@ TEST_CASE("ExcitationCommand: the command stays inside the envelope's limits, a 
   CHECK(r.u[250] == doctest::Approx(0.10));  // the pulse's end, ramped down
 }
 
+TEST_CASE("ExcitationCommand: the hold takes over after an open-loop step from where the piston is, without a jump") {
+  ExcitationPlanParams p = plan_with_check(ExcitationStepKind::kClosedLoop);
+  p.step_count = 4;  // check, closed, open, closed
+  p.steps[2] = p.steps[1];
+  p.steps[2].kind = ExcitationStepKind::kOpenLoop;
+  p.steps[2].signal.amplitude_extend = 0.5;  // it drifts out, open loop
+  p.steps[2].signal.amplitude_retract = 0.1;
+  p.steps[3] = p.steps[1];
+  ExcitationCommand c(p, kT);
+  const IntegratorRun r = run(c, 0.08, 0.0, c.duration_s());
+  const int third = static_cast<int>(std::lround((p.steps[0].duration_s() + 2 * p.steps[1].duration_s()) / kT));
+  REQUIRE(r.step[third - 1] == 2);
+  REQUIRE(r.step[third] == 3);
+  CHECK(std::abs(r.x[third] - p.centre_m) > 0.002);  // the open loop left it off the centre ...
+  CHECK(std::abs(r.u[third]) < 1e-6);                  // ... where the hold takes it from: e = 0, nothing injected yet
+  // No step of u as the hold takes over (taking over at the centre, kp·e would be 0.5 at once).
+  for (int k = third; k < third + 50; ++k) CHECK(std::abs(r.u[k + 1] - r.u[k]) < 0.05);
+  CHECK(r.x.back() == doctest::Approx(p.centre_m).epsilon(0.05));
+}
+
 TEST_CASE("ExcitationCommand: an open-loop step is the signal alone, rate-limited") {
   ExcitationPlanParams p = plan_with_check(ExcitationStepKind::kOpenLoop);
   ExcitationCommand c(p, kT);

@@ -88,11 +88,11 @@ TEST_CASE("excitation.toml: a band the loop's period cannot excite is refused") 
 
 TEST_CASE("excitation.toml: an amplitude that cannot fit the window is refused before anything moves") {
   // Closed loop: 5 / kp = 50 mm of proportional band against 40 mm, half the way to the edge.
-  CHECK_REFUSED(load(replaced(plan_text(), "amplitude_extend = 0.6", "amplitude_extend = 8.0"),
+  CHECK_REFUSED(load(replaced(plan_text(), "amplitude_extend = 0.45", "amplitude_extend = 8.0"),
                      {{"envelope.command_max", "10.0"}}),
                 "steps[1].amplitude_extend", "proportional band");
   // Closed loop, beyond the command limit with the hold's share.
-  CHECK_REFUSED(load(replaced(plan_text(), "amplitude_extend = 0.6", "amplitude_extend = 2.0")),
+  CHECK_REFUSED(load(replaced(plan_text(), "amplitude_extend = 0.45", "amplitude_extend = 2.0")),
                 "steps[1].amplitude_extend", "must be <= envelope.command_max");
   // Open loop: 0.25 m/s for 1 s of one sign (0.5 Hz) is 250 mm, the window's half is 80 mm.
   CHECK_REFUSED(load(replaced(plan_text(), "loop = \"closed\"", "loop = \"open\"")), "steps[1].amplitude_extend",
@@ -103,6 +103,11 @@ TEST_CASE("excitation.toml: an amplitude that cannot fit the window is refused b
 
 TEST_CASE("excitation.toml: each bad envelope value is named") {
   CHECK_REFUSED(load(plan_text(), {{"envelope.margin_m", "0.1"}}), "envelope.margin_m", "leaves no window");
+  CHECK_REFUSED(load(plan_text(), {{"envelope.margin_m", "0.0"}}), "envelope.margin_m", "> 0");
+  CHECK_REFUSED(load(plan_text(), {{"envelope.end_stop_max_m", "0.5"}}), "envelope.end_stop_max_m",
+                "position sensor's plausible range");
+  CHECK_REFUSED(load(plan_text(), {{"envelope.pressure_max_pa", "5e7"}}), "envelope.pressure_max_pa",
+                "transducers' plausible range");
   CHECK_REFUSED(load(plan_text(), {{"envelope.pressure_min_pa", "-2e5"}}), "envelope.pressure_min_pa", "vacuum");
   CHECK_REFUSED(load(plan_text(), {{"envelope.pressure_max_pa", "5e4"}}), "envelope.pressure_min_pa",
                 "must be < pressure_max_pa");

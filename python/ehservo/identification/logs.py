@@ -3,7 +3,9 @@ runs of one control period.
 
 Row j holds the state sampled at t_run_s (x1_m, x2_m_s, p1_pa, p2_pa, all at the same instant) and `spool`, the
 valve opening held from that instant over the next period. A row is usable when the node was running, no fault
-was latched and an excitation step was active (phase == "running", faults == 0, step >= 0).
+was latched, an excitation step was active and every device's sample answered the SYNC it is of (phase ==
+"running", faults == 0, step >= 0, fresh == 1: a sample that came late leaves the last one held in its row, which
+would pair the wrong states with the period's opening).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 SIGNALS = ("x1_m", "x2_m_s", "p1_pa", "p2_pa", "spool")
-REQUIRED_COLUMNS = ("t_run_s", "phase", "faults", "step") + SIGNALS
+REQUIRED_COLUMNS = ("t_run_s", "phase", "faults", "step", "fresh") + SIGNALS
 # t_run_s is printed to 1 µs; a spacing within 1 % of the period (at least 2 µs) is one period.
 PERIOD_TOLERANCE = 0.01
 PRINT_RESOLUTION_S = 2e-6
@@ -92,7 +94,8 @@ def read_log(path: Path) -> Log:
             if len(row) != len(header):
                 raise LogError(f"{path}: line {line}: {len(row)} fields, the header has {len(header)}")
             usable = (row[col["phase"]] == "running" and _number(path, line, "faults", row[col["faults"]], int) == 0
-                      and _number(path, line, "step", row[col["step"]], int) >= 0)
+                      and _number(path, line, "step", row[col["step"]], int) >= 0
+                      and _number(path, line, "fresh", row[col["fresh"]], int) == 1)
             if not usable:
                 continue
             numbers = [_number(path, line, c, row[col[c]]) for c in ("t_run_s",) + SIGNALS]
@@ -104,7 +107,7 @@ def read_log(path: Path) -> Log:
     if rows == 0:
         raise LogError(f"{path}: no rows after the header")
     if not values:
-        raise LogError(f"{path}: no usable rows (phase running, faults 0, step >= 0) among its {rows}")
+        raise LogError(f"{path}: no usable rows (phase running, faults 0, step >= 0, fresh 1) among its {rows}")
     return _split(path, rows, np.array(lines), np.array(values))
 
 

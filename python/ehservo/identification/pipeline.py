@@ -14,7 +14,7 @@ from ehservo.identification import equations as eq
 from ehservo.identification import outputs
 from ehservo.identification.least_squares import Fit, fit
 from ehservo.identification.logs import LogError, Segment, read_logs
-from ehservo.identification.rules import (NON_NEGATIVE, RELATIVE_FLOOR, WIDEN_FACTOR, Nuisance, identified,
+from ehservo.identification.rules import (NON_NEGATIVE, RELATIVE_FLOOR, WIDEN_FACTOR, Nuisance, identified, trusted,
                                          nuisance_used, parameter_box)
 
 DECIMATION = 5          # cutoff fs/10: 100 Hz at 1 kHz, four times the 25 Hz hydraulic mode (32 Hz at βe = 3.2e8)
@@ -162,7 +162,8 @@ def identify(logs: Sequence[Path], rig: Path, out_dir: Path, *, progress: Progre
 
     names = eq.THETA_NAMES
     theta_hat, lower, upper = (est.column(a, names) for a in ("estimate", "lower", "upper"))
-    flags = tuple(identified(t, lo, hi, True) for t, lo, hi in zip(theta_hat, lower, upper))
+    flags = tuple(identified(t, lo, hi, True) and trusted(fit.lag1_whitened, fit.condition_number)
+                  for (fit, _), t, lo, hi in zip(map(est.parameter, names), theta_hat, lower, upper))
     box = scenario["parameter_box"]
     prior_min, prior_max = np.asarray(box["theta_min"], float), np.asarray(box["theta_max"], float)
     prior = (prior_min + prior_max) / 2

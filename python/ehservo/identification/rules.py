@@ -14,6 +14,13 @@ MAX_RELATIVE_HALF_WIDTH = 0.5  # identified: 0 outside the 95 % interval and hal
 # A whitened residual with |lag-1 autocorrelation| above this is reported as not white: the model misses something
 # the data hold (a disturbance, friction) or the log has no sensor noise, and that problem's intervals do not hold.
 WHITENESS_LIMIT = 0.2
+# Beyond the interval rule, an equation's parameters are all not identified when the equation does not explain the
+# data or the data do not excite it: its whitened residual's |lag-1| above EXPLAINED_LAG1 (a term the model lacks
+# dominates what is left, e.g. a disturbance d1 in the mechanics: 0.999 where the noise alone gives about 0), or
+# the condition number of its column-scaled matrix above MAX_CONDITION (persistence of excitation: the columns
+# nearly dependent).
+EXPLAINED_LAG1 = 0.5
+MAX_CONDITION = 1e6
 WIDEN_FACTOR = 3.0      # box half-width: 3 × the 95 % half-width (about 6 σ) ...
 RELATIVE_FLOOR = 0.25   # ... and at least 25 % of θ̂ (βe's drift with temperature and air, the model's bias)
 POSITIVE_FLOOR = 0.1    # θ2, θ4 > 0: their lower bound no lower than a tenth of θ̂ (θ̂4 divides u_a, θ4min ks3 (43))
@@ -38,6 +45,11 @@ class Nuisance:
     lower: float
     upper: float
     identified: bool
+
+
+def trusted(lag1_whitened: Mapping[str, float], condition_number: float) -> bool:
+    """Whether one least-squares problem's parameters can be identified at all (EXPLAINED_LAG1, MAX_CONDITION)."""
+    return bool(max(abs(v) for v in lag1_whitened.values()) <= EXPLAINED_LAG1 and condition_number <= MAX_CONDITION)
 
 
 def identified(estimate: float, lower: float, upper: float, non_negative: bool) -> bool:

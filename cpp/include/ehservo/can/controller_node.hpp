@@ -140,6 +140,10 @@ struct NodeSample {
   Scalar u = 0;         // the command sent (0 unless running)
   Scalar spool_actual = 0;
   cia408::ValveState valve = cia408::ValveState::kNotReady;
+  // Running: every device's TPDO answered the SYNC the samples are of (one
+  // that came late leaves the last one held, which an identification of the
+  // plant must not take for this period's).
+  bool fresh = false;
 };
 
 inline constexpr std::size_t kNodeFramesCapacity = 8;
@@ -601,6 +605,8 @@ class ControllerNode {
     sample_.t_run = tr;
     sample_.reference = r;
     sample_.measurement = y_;
+    sample_.fresh = true;
+    for (const DeviceSupervision& s : supervision_) sample_.fresh = sample_.fresh && s.answered_last_sync(counters_.syncs);
     if (!std::isfinite(u)) latch(kFaultCommandNotFinite);
     if (!faults_.any()) breach(envelope_.command(u, u_sent_, map_.bus.sync_period_s));
     return ValveCommand{cia408::kCommandActive, u};

@@ -145,7 +145,7 @@ inline void validate_excitation(Validator& v, ExcitationConfig& c, const RigConf
   SafetyEnvelope& e = c.envelope;
   ExcitationPlanParams& p = c.plan;
   v.less("envelope.end_stop_min_m", c.end_stop_min_m, "end_stop_max_m", c.end_stop_max_m);
-  v.non_negative("envelope.margin_m", c.margin_m);
+  v.positive("envelope.margin_m", c.margin_m);
   e.enabled = true;
   e.position_min_m = c.end_stop_min_m + c.margin_m;
   e.position_max_m = c.end_stop_max_m - c.margin_m;
@@ -153,6 +153,21 @@ inline void validate_excitation(Validator& v, ExcitationConfig& c, const RigConf
   if (!(width > 0))
     v.fail("envelope.margin_m", format_real(c.margin_m) + " leaves no window between the end stops [" +
                                     format_real(c.end_stop_min_m) + ", " + format_real(c.end_stop_max_m) + "]");
+  // Inside what the sensors can report: a limit beyond a sensor's range would never show its breach.
+  const PdoSignal& position = rig.can.position_sensor.position;
+  if (width > 0 && !(e.position_min_m >= position.plausible_min && e.position_max_m <= position.plausible_max))
+    v.fail("envelope.end_stop_max_m", "the window [" + format_real(e.position_min_m) + ", " +
+                                          format_real(e.position_max_m) + "] m must lie inside the position sensor's "
+                                          "plausible range [" + format_real(position.plausible_min) + ", " +
+                                          format_real(position.plausible_max) + "] (the rig file)");
+  for (const PdoSignal* p : {&rig.can.pressure_p1.pressure, &rig.can.pressure_p2.pressure})
+    if (!(e.pressure_min_pa >= p->plausible_min && e.pressure_max_pa <= p->plausible_max)) {
+      v.fail("envelope.pressure_max_pa", "[pressure_min_pa, pressure_max_pa] = [" + format_real(e.pressure_min_pa) +
+                                             ", " + format_real(e.pressure_max_pa) + "] Pa must lie inside the "
+                                             "transducers' plausible range [" + format_real(p->plausible_min) + ", " +
+                                             format_real(p->plausible_max) + "] (the rig file)");
+      break;
+    }
   v.positive("envelope.velocity_max_m_s", e.velocity_max_m_s);
   v.greater("envelope.pressure_min_pa", e.pressure_min_pa, "absolute vacuum (gauge)", kCavitationPressurePa);
   v.less("envelope.pressure_min_pa", e.pressure_min_pa, "pressure_max_pa", e.pressure_max_pa);

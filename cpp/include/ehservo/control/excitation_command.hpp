@@ -11,9 +11,11 @@
 //     (direction_check): a closed loop on an inverted sign runs away;
 //   open loop: the injected signal alone;
 //   closed loop: a PID (pid.hpp) holding `centre_m` plus the injected
-//     signal, the hold moving there from where the first closed-loop step
-//     found the piston along TrajectoryApproach's C³ blend.
-// After the last step the hold stays, without injection (finished()). The
+//     signal, the hold moving there along TrajectoryApproach's C³ blend from
+//     wherever it takes over (the first closed-loop step, or one after an
+//     open-loop step), its integrator reset: it never jumps.
+// After the last step the hold stays if it held the last step, without
+// injection (finished()); after an open-loop last step u stays 0. The
 // command is kept inside the envelope's amplitude and rate limits here, so
 // that the node's own check of them (SafetyEnvelope) guards against this
 // code, not against the plan. The node's reference is not used.
@@ -109,14 +111,18 @@ class ExcitationCommand {
     diag_.plan_step = i < plan_.step_count ? i : -1;
     diag_.e = ControllerDiagnostics::kNone;
     Scalar u = 0;
+    bool held = false;
     if (diag_.check_failure == kDirectionCheckPassed) {
-      if (i < plan_.step_count && plan_.steps[i].kind == ExcitationStepKind::kDirectionCheck)
+      if (i < plan_.step_count && plan_.steps[i].kind == ExcitationStepKind::kDirectionCheck) {
         u = direction_check(plan_.steps[i].check, t - start_s_[i], y.position_m);
-      else if (i < plan_.step_count && plan_.steps[i].kind == ExcitationStepKind::kOpenLoop)
+      } else if (i < plan_.step_count && plan_.steps[i].kind == ExcitationStepKind::kOpenLoop) {
         u = signal_[i].value(t - start_s_[i]);
-      else if (i < plan_.step_count || holding_)
+      } else if (i < plan_.step_count || holding_) {
         u = hold(t, y) + (i < plan_.step_count ? signal_[i].value(t - start_s_[i]) : 0);
+        held = true;
+      }
     }
+    holding_ = held;
     // Inside the envelope's limits: the amplitude, then the rate from the last command.
     const Scalar limit = plan_.command_max, step = plan_.command_rate_max_per_s * h_;
     u = std::clamp(u, -limit, limit);
@@ -179,10 +185,10 @@ class ExcitationCommand {
     diag_.check_failure = travel <= -min_travel ? reversed : none;
   }
 
-  // The PID about the centre, moving there from where it found the piston.
+  // The PID about the centre, moving there from where it took over (it did
+  // not hold in the last period).
   Scalar hold(Scalar t, const Measurement& y) noexcept {
     if (!holding_) {
-      holding_ = true;
       hold_start_s_ = t;
       move_.start(y.position_m - plan_.centre_m, plan_.move);
       pid_.reset();
@@ -202,7 +208,7 @@ class ExcitationCommand {
   std::array<Scalar, ExcitationPlanParams::kMaxSteps> start_s_{};
   Scalar end_s_ = 0;
   TrajectoryApproach move_;
-  bool holding_ = false;
+  bool holding_ = false;  // the hold ran in the last period
   Scalar hold_start_s_ = 0;
   Scalar u_last_ = 0;
   Scalar pulse_start_x_ = 0, pulse_start_s_ = 0;
