@@ -230,12 +230,32 @@ TEST_CASE("ExcitationCommand: the direction check fails on a reversed sign and o
     int at = -1;
     for (int k = 0; k < 1000 && !failure; ++k) {
       const double u = c.update(k * kT, Reference{}, y);
-      y.position_m += kT * 0.08 * std::abs(u);
+      y.velocity_m_s = 0.08 * std::abs(u);
+      y.position_m += kT * y.velocity_m_s;
       failure = c.diagnostics().check_failure;
       at = k;
     }
     CHECK(failure == kRetractPulseReversed);
     CHECK(at == 699);  // in the step's last period: it ends at 3·0.2 + 2·0.05 s
+  }
+}
+
+TEST_CASE("ExcitationCommand: the direction check fails when the velocity signal disagrees with the position") {
+  for (const double sign : {-1.0, 0.0}) {  // an inverted velocity scale; a sensor whose velocity stays 0
+    CAPTURE(sign);
+    ExcitationCommand c(plan_with_check(ExcitationStepKind::kClosedLoop), kT);
+    Measurement y;
+    std::uint32_t failure = 0;
+    int at = -1;
+    for (int k = 0; k < 700 && !failure; ++k) {
+      const double u = c.update(k * kT, Reference{}, y);
+      y.position_m += kT * 0.08 * u;
+      y.velocity_m_s = sign * 0.08 * u;
+      failure = c.diagnostics().check_failure;
+      at = k;
+    }
+    CHECK(failure == kVelocityDisagrees);
+    CHECK(at == 450);  // the extend pulse's judging tick
   }
 }
 
@@ -247,7 +267,8 @@ TEST_CASE("ExcitationCommand: the direction check judges each pulse against the 
   std::uint32_t failure = 0;
   for (int k = 0; k < 700; ++k) {
     const double u = c.update(k * kT, Reference{}, y);
-    y.position_m += kT * (0.08 * u + 0.005);
+    y.velocity_m_s = 0.08 * u + 0.005;
+    y.position_m += kT * y.velocity_m_s;
     failure |= c.diagnostics().check_failure;
   }
   CHECK(failure == kDirectionCheckPassed);

@@ -88,13 +88,15 @@ def run(args, out: TextIO) -> int:
                      f"{_stats(before)} with the identified scenario's gains, {_stats(after)} tuned "
                      f"(`check/summary.md`).")
         out.write(lines[-1] + "\n")
-        # Judged on the plants the tuning never saw: the tuned gains only if their tail is better there.
+        # Judged on the plants the tuning never saw: the tuned gains only if their 95th percentile is better
+        # there and their worst plant no worse (a tail traded for the median is no gain on a real machine).
         better = (after["diverged"] == 0 and after["p95_max_abs_e"] is not None
-                  and after["p95_max_abs_e"] < before["p95_max_abs_e"])
+                  and after["p95_max_abs_e"] < before["p95_max_abs_e"]
+                  and after["worst_max_abs_e"] <= before["worst_max_abs_e"])
         deployed = tuned.scenario if better else identified
         lines.append(("The tuned gains are deployed" if better else
                       "The tuned gains did not beat the identified scenario's on those plants: the identified "
-                      "scenario is deployed") + " (p95 of max |e| on the check).")
+                      "scenario is deployed") + " (p95 and worst max |e| on the check).")
     else:
         out.write("3/4 tune: skipped (no --tune)\n")
     out.write("4/4 deploy\n")

@@ -6,7 +6,10 @@
 //     a pause, a pulse −a, a pause; each pulse must move the piston by at
 //     least min_travel_m in its sign beyond that drift by the end of the
 //     pause after it, as model (2) and the rig file's scales have it (a
-//     positive opening extends, x grows). Anything else is
+//     positive opening extends, x grows), and the measured velocity must
+//     say so too (its integral over the pulse at least half the travel, in
+//     its sign: an inverted velocity scale turns the hold's kd into positive
+//     feedback). Anything else is
 //     reported in diagnostics().check_failure, which the node latches
 //     (direction_check): a closed loop on an inverted sign runs away;
 //   open loop: the injected signal alone;
@@ -80,6 +83,7 @@ enum DirectionCheckFailure : std::uint32_t {
   kExtendPulseNoResponse = 2,
   kRetractPulseReversed = 3,
   kRetractPulseNoResponse = 4,
+  kVelocityDisagrees = 5,  // the position answered, the velocity signal did not (its scale's sign, or none)
 };
 
 class ExcitationCommand {
@@ -100,7 +104,7 @@ class ExcitationCommand {
     for (int i = 0; i < plan_.step_count; ++i) signal_[i] = ExcitationSignal(plan_.steps[i].signal, h_);
     holding_ = false;
     u_last_ = 0;
-    pulse_start_x_ = pulse_start_s_ = drift_m_s_ = 0;
+    pulse_start_x_ = pulse_start_s_ = drift_m_s_ = velocity_travel_ = 0;
     check_stage_ = 0;
     diag_ = ControllerDiagnostics{};
   }
@@ -114,7 +118,7 @@ class ExcitationCommand {
     bool held = false;
     if (diag_.check_failure == kDirectionCheckPassed) {
       if (i < plan_.step_count && plan_.steps[i].kind == ExcitationStepKind::kDirectionCheck) {
-        u = direction_check(plan_.steps[i].check, t - start_s_[i], y.position_m);
+        u = direction_check(plan_.steps[i].check, t - start_s_[i], y);
       } else if (i < plan_.step_count && plan_.steps[i].kind == ExcitationStepKind::kOpenLoop) {
         u = signal_[i].value(t - start_s_[i]);
       } else if (i < plan_.step_count || holding_) {
@@ -147,7 +151,8 @@ class ExcitationCommand {
 
   // The pulses, each judged at the end of the pause after it against the
   // drift the first pause showed.
-  Scalar direction_check(const DirectionCheckParams& c, Scalar tau, Scalar x) noexcept {
+  Scalar direction_check(const DirectionCheckParams& c, Scalar tau, const Measurement& y) noexcept {
+    const Scalar x = y.position_m;
     const Scalar plus_on = c.pause_s, plus_judged = plus_on + c.pulse_s + c.pause_s;
     const Scalar minus_on = plus_judged, minus_judged = minus_on + c.pulse_s + c.pause_s - h_;  // the last period
     if (check_stage_ == 0) {
@@ -160,13 +165,16 @@ class ExcitationCommand {
       start_pulse(x, tau);
     }
     if (check_stage_ == 2 && tau >= plus_judged - 1e-9) {
-      judge(x - pulse_start_x_ - drift(tau), c.min_travel_m, kExtendPulseReversed, kExtendPulseNoResponse);
+      judge(x - pulse_start_x_ - drift(tau), velocity_travel_ - drift(tau), c.min_travel_m, kExtendPulseReversed,
+            kExtendPulseNoResponse);
       start_pulse(x, tau);
     }
     if (check_stage_ == 3 && tau >= minus_judged - 1e-9) {
-      judge(pulse_start_x_ - x + drift(tau), c.min_travel_m, kRetractPulseReversed, kRetractPulseNoResponse);
+      judge(pulse_start_x_ - x + drift(tau), -velocity_travel_ + drift(tau), c.min_travel_m, kRetractPulseReversed,
+            kRetractPulseNoResponse);
       check_stage_ = 4;
     }
+    velocity_travel_ += h_ * y.velocity_m_s;  // over the pulse and its pause, from the period it began
     if (diag_.check_failure != kDirectionCheckPassed) return 0;
     if (tau >= plus_on - 1e-9 && tau < plus_on + c.pulse_s - 1e-9) return c.amplitude;
     if (tau >= minus_on - 1e-9 && tau < minus_on + c.pulse_s - 1e-9) return -c.amplitude;
@@ -176,12 +184,18 @@ class ExcitationCommand {
   void start_pulse(Scalar x, Scalar tau) noexcept {
     pulse_start_x_ = x;
     pulse_start_s_ = tau;
+    velocity_travel_ = 0;
     ++check_stage_;
   }
   Scalar drift(Scalar tau) const noexcept { return drift_m_s_ * (tau - pulse_start_s_); }
 
-  void judge(Scalar travel, Scalar min_travel, std::uint32_t reversed, std::uint32_t none) noexcept {
-    if (travel >= min_travel) return;
+  // travel: the position's, in the pulse's sign, beyond the drift; by_velocity: the same from the measured
+  // velocity.
+  void judge(Scalar travel, Scalar by_velocity, Scalar min_travel, std::uint32_t reversed, std::uint32_t none) noexcept {
+    if (travel >= min_travel) {
+      if (!(by_velocity >= 0.5 * travel)) diag_.check_failure = kVelocityDisagrees;
+      return;
+    }
     diag_.check_failure = travel <= -min_travel ? reversed : none;
   }
 
@@ -213,6 +227,7 @@ class ExcitationCommand {
   Scalar u_last_ = 0;
   Scalar pulse_start_x_ = 0, pulse_start_s_ = 0;
   Scalar drift_m_s_ = 0;  // the first pause's: what the piston does at u = 0
+  Scalar velocity_travel_ = 0;  // ∫ measured velocity dt since the pulse began
   int check_stage_ = 0;
   ControllerDiagnostics diag_;
 };
