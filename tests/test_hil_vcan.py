@@ -101,7 +101,8 @@ def test_a_killed_controller_leaves_the_valve_failing_safe_on_its_own_heartbeat_
     [(silent, before, limit)] = re.findall(r"valve's heartbeat consumer tripped: the controller silent ([0-9.]+) s "
                                            r"at this check, ([0-9.]+) s at the one before; consumer time ([0-9.]+) s",
                                            r["rig_output"])
-    assert float(limit) == consumer and float(before) <= consumer < float(silent)
+    # (printed to 1 µs: a check a fraction of a µs past the consumer time prints equal to it)
+    assert float(limit) == consumer and float(before) <= consumer <= float(silent)
     assert r["silent_s_before_emcy"] > consumer
     assert "valve FAULT_HOLD" in r["rig_output"]  # its fail-safe state: the spool centred
 

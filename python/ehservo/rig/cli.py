@@ -57,8 +57,8 @@ def run_cli(*, config: str, channel: Optional[str] = None, interface: str = "soc
                       f"{'none' if cw is None else f'0x{cw:04X}'}; {rig.record.frames_received} frames in, "
                       f"{rig.record.frames_sent} out{f'; log {log}' if log else ''}\n")
             for _, device, silent, before, limit in rig.record.consumer_trips:
-                out.write(f"ehservo rig: {device}'s heartbeat consumer tripped: the controller silent {silent:.4f} s "
-                          f"at this check, {'-' if before is None else f'{before:.4f}'} s at the one before; "
+                out.write(f"ehservo rig: {device}'s heartbeat consumer tripped: the controller silent {silent:.6f} s "
+                          f"at this check, {'-' if before is None else f'{before:.6f}'} s at the one before; "
                           f"consumer time {limit:g} s\n")
             out.flush()
     finally:
