@@ -1,5 +1,5 @@
 # The two commands of the README. Both set up a fresh machine first.
-.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz fuzz-long test-python vm-prepare bench bench-soak setup setup-system deb
+.PHONY: reproduce test test-cpp test-cpp-arm64 test-fuzz fuzz-long test-python test-acceptance vm-prepare bench bench-soak setup setup-system deb docs
 
 OUT ?= out
 
@@ -16,15 +16,16 @@ reproduce: setup
 	.venv/bin/ehservo reproduce --case all --out $(OUT)
 	.venv/bin/ehservo study --out $(OUT)
 
-# Every test: the C++ unit tests under ctest (natively and, cross-built, for
-# arm64 under qemu-aarch64), the bounded fuzz run, then the Python suite
-# (which builds and checks the Debian packages too).
-test: setup vm-prepare test-cpp test-cpp-arm64 test-fuzz test-python
+# Every test: the docs site, the C++ unit tests under ctest (natively and,
+# cross-built, for arm64 under qemu-aarch64), the bounded fuzz run, the Python
+# suite (which builds and checks the Debian packages too), then the example
+# suite of a user's own from a venv of its own with the built wheel.
+test: setup docs vm-prepare test-cpp test-cpp-arm64 test-fuzz test-python test-acceptance
 
 # The CAN tests run in a QEMU VM with Debian's kernel (this kernel has no CAN):
 # qemu, the kernel and the initramfs, fetched and built once into ~/.cache.
 vm-prepare:
-	python3 tools/vcan_vm.py --prepare
+	.venv/bin/python -m ehservo.vcan_vm --prepare
 
 test-cpp:
 	cmake -S . -B build/cpp -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON >/dev/null
@@ -64,7 +65,7 @@ test-fuzz:
 	rm -rf build/fuzz/corpus && mkdir -p build/fuzz/corpus
 	build/fuzz/fuzz_controller_node -runs=200000 -seed=1 -print_final_stats=1 build/fuzz/corpus cpp/fuzz/corpus \
 	  > build/fuzz/fuzz.log 2>&1 || { tail -60 build/fuzz/fuzz.log; exit 1; }
-	tail -7 build/fuzz/fuzz.log
+	sed -n '/^Done [0-9]* runs/,$$p' build/fuzz/fuzz.log  # the summary: from libFuzzer's 'Done N runs' on
 
 # The same fuzzer for 10^7 executions (about 5 minutes here), for the record.
 fuzz-long:
@@ -74,7 +75,7 @@ fuzz-long:
 	rm -rf build/fuzz/corpus-long && mkdir -p build/fuzz/corpus-long
 	build/fuzz/fuzz_controller_node -runs=10000000 -seed=1 -print_final_stats=1 build/fuzz/corpus-long cpp/fuzz/corpus \
 	  > build/fuzz/fuzz-long.log 2>&1 || { tail -60 build/fuzz/fuzz-long.log; exit 1; }
-	tail -7 build/fuzz/fuzz-long.log
+	sed -n '/^Done [0-9]* runs/,$$p' build/fuzz/fuzz-long.log
 
 # The benchmarks: bench/results.{json,md} (about 5 minutes), then memory and time of long runs against their
 # simulated duration, 10 s to 1 h: bench/long_runs.{json,md} (about 2 minutes), then Monte Carlo throughput,
@@ -90,3 +91,12 @@ bench-soak: setup
 
 test-python:
 	.venv/bin/python -m pytest
+
+# examples/acceptance/, as a third party runs it: the wheel installed into build/acceptance/venv.
+test-acceptance:
+	bash scripts/acceptance.sh
+
+# The user documentation as a site (MkDocs, the Python API from the docstrings) into build/docs/site/;
+# a warning fails it. Its own virtual environment, build/docs-venv.
+docs:
+	bash scripts/docs.sh

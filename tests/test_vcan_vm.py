@@ -1,11 +1,10 @@
-"""tools/vcan_vm.py: commands run in a QEMU VM with vcan0 up, their results come back.
+"""ehservo.vcan_vm: commands run in a QEMU VM with vcan0 up, their results come back.
 
 Not skipped anywhere: qemu and the kernel are installed/fetched by the tool itself
 (apt-get as root), so these run in CI even though the host kernel refuses AF_CAN.
 """
 
 import contextlib
-import importlib.util
 import json
 import os
 import subprocess
@@ -16,12 +15,9 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-TOOL = ROOT / "tools" / "vcan_vm.py"
+from ehservo import vcan_vm
 
-_spec = importlib.util.spec_from_file_location("vcan_vm", TOOL)
-vcan_vm = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(vcan_vm)
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.vm
 
@@ -66,7 +62,7 @@ def test_can_frame_sent_on_vcan0_is_received_by_a_second_socket(tmp_path):
 
 
 def test_cli_propagates_exit_code_stdout_and_stderr():
-    r = subprocess.run([sys.executable, str(TOOL), "--timeout", "180", "--",
+    r = subprocess.run([sys.executable, "-m", "ehservo.vcan_vm", "--timeout", "180", "--",
                         "sh", "-c", "echo hi; echo oops >&2; exit 3"],
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 3, r.stderr
@@ -81,8 +77,7 @@ def test_cwd_environment_and_results_export(tmp_path):
     work.mkdir()
     script = textwrap.dedent(f"""
         import json, os, sys
-        sys.path.insert(0, {str(TOOL.parent)!r})
-        import vcan_vm
+        from ehservo import vcan_vm
         env = {{k: v for k, v in os.environ.items() if k != "LC_CTYPE"}}  # LC_CTYPE: PEP 538
         report = {{"cwd": os.getcwd(), "env": env, "host_has_vcan": vcan_vm.host_has_vcan(),
                    "kernel": os.uname().release, "uid": os.getuid()}}
@@ -107,7 +102,7 @@ def test_cwd_environment_and_results_export(tmp_path):
 def test_cli_kills_a_command_still_running_at_the_timeout():
     # --timeout counts from the command's start, so a slow boot does not eat into it.
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, str(TOOL), "--timeout", "2", "--",
+    r = subprocess.run([sys.executable, "-m", "ehservo.vcan_vm", "--timeout", "2", "--",
                         "sh", "-c", "echo before; sleep 600"],
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == vcan_vm.EXIT_TIMEOUT, r.stderr

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Run a command inside a small QEMU VM whose kernel has SocketCAN, with ``vcan0`` up.
 
-    tools/vcan_vm.py [--cache DIR] [--results DIR] [--timeout S] [--cwd DIR]
+    python -m ehservo.vcan_vm [--cache DIR] [--results DIR] [--timeout S] [--cwd DIR]
                      [--env K=V ...] [-v] -- COMMAND ARGS...
-    tools/vcan_vm.py --prepare [--cache DIR]
+    python -m ehservo.vcan_vm --prepare [--cache DIR]
 
 Why: the host kernel of the CI machine refuses AF_CAN; Debian's own kernel has CAN as
 modules and boots under QEMU/TCG (software emulation) in about 4-5 s with this setup.
@@ -409,6 +409,20 @@ class _DownloadFailed(VMError):
     pass
 
 
+def not_ready(cache: Path | None = None) -> str | None:
+    """None if a VM can boot now with nothing installed or fetched (qemu, a static busybox and a prepared
+    kernel in the cache), else what is missing and the command that prepares it."""
+    missing = [what for what, ok in (("qemu-system-x86_64", shutil.which("qemu-system-x86_64")),
+                                     ("a static busybox", _static_busybox()),
+                                     ("a prepared kernel", _complete_entries(Path(cache) if cache
+                                                                             else default_cache_dir())))
+               if not ok]
+    if not missing:
+        return None
+    return (f"the vcan VM is not prepared (no {', no '.join(missing)}): `python -m ehservo.vcan_vm --prepare` "
+            "installs qemu and busybox with apt-get and fetches Debian's kernel, once")
+
+
 def prepare(cache: Path | None = None, *, quiet: bool = False) -> Path:
     """Install the host tools, fetch the kernel and build the initramfs; return the entry.
 
@@ -727,7 +741,7 @@ def run_with_vcan(argv, *, cwd=None, env=None, timeout: float = DEFAULT_TIMEOUT_
 
 def main(args: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="vcan_vm.py", description=__doc__,
+        prog="python -m ehservo.vcan_vm", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         usage="%(prog)s [options] -- COMMAND ARGS...  |  %(prog)s --prepare")
     parser.add_argument("--prepare", action="store_true",
