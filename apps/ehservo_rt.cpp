@@ -113,14 +113,54 @@ struct Options {
   bool sim = false;
   bool require_rt = false;
   int priority = 80;
+  double wait_for_link_s = 0;  // the CAN interface absent or down at the start: wait this long for it
 };
 
 constexpr const char* kUsage =
-    "usage: ehservo-rt --config RIG.toml [--can IFACE | --sim [--period S]] [--duration S|inf] [--log FILE]\n"
-    "                  [--require-rt] [--priority N]\n"
+    "usage: ehservo-rt --config RIG.toml [--can IFACE [--wait-for-link S] | --sim [--period S]] [--duration S|inf]\n"
+    "                  [--log FILE] [--require-rt] [--priority N]\n"
     "       ehservo-rt --config RIG.toml --excite PLAN.toml [--can IFACE | --sim] [--duration S|inf] --log FILE\n"
     "       ehservo-rt --check-config RIG.toml\n"
     "       ehservo-rt --version\n";
+
+// --help: the usage, then every option and the exit status (the man page, ehservo-rt(1), says the same).
+constexpr const char* kHelp =
+    "\n"
+    "The real-time CANopen master of a valve-controlled cylinder: SDO boot-up of the rig's devices, then SYNC,\n"
+    "read -> update -> write every period, every fault latched in the tick it is seen, the valve driven to its\n"
+    "safe state and confirmed.\n"
+    "\n"
+    "options:\n"
+    "  --config RIG.toml      the rig file to run (its scenario, devices, supervision)\n"
+    "  --can IFACE            the SocketCAN interface (default: the rig file's can_interface)\n"
+    "  --wait-for-link S      the CAN interface absent or down at the start: wait up to S s, in [0, 3600], for it\n"
+    "                         to be up (after boot, while systemd-networkd brings it up); default 0: it must be\n"
+    "                         up already. Either way an interface that is not CAN is refused at once\n"
+    "  --sim                  the rig scenario's simulated plant in-process instead of the bus (software in the\n"
+    "                         loop): the same node, controller and fail-safes\n"
+    "  --period S             with --sim, a loop period other than the rig's SYNC period, in [1e-5, 1] s\n"
+    "  --duration S|inf       run for S seconds, in (0, 86400] (default 10; --excite: until the plan ends), or\n"
+    "                         with inf until SIGINT, SIGTERM, SIGHUP or SIGQUIT\n"
+    "  --log FILE             the telemetry of every period as CSV, written by a thread of its own through a\n"
+    "                         fixed ring (rows it could not keep up with are counted, never blocking the loop)\n"
+    "  --excite PLAN.toml     run an excitation plan (commissioning) instead of the controller, under the plan's\n"
+    "                         safety envelope in every period; needs --log (ehservo identify reads it)\n"
+    "  --require-rt           refuse to run without locked memory and SCHED_FIFO (else a warning says why)\n"
+    "  --priority N           the SCHED_FIFO priority, 1 to 99 (default 80)\n"
+    "  --check-config RIG.toml  validate the rig file and its scenario, touching no bus; print what it would run\n"
+    "  --version              print the version\n"
+    "  -h, --help             this help\n"
+    "\n"
+    "exit status (the first that applies):\n"
+    "  4  the valve did not confirm its safe state: the node escalated (NMT Stop, SYNC stopped); check the valve\n"
+    "  1  the CAN interface or the telemetry file could not be opened or written (the interface absent, down\n"
+    "     or not CAN when the wait ended)\n"
+    "  5  a fault latched during the run; the valve confirmed its safe state\n"
+    "  0  done, or stopped by a signal; the valve confirmed its safe state\n"
+    "  before the loop: 2 bad arguments or a rig file that does not validate (every problem listed),\n"
+    "                   3 --require-rt without the real-time privileges\n"
+    "\n"
+    "See ehservo-rt(1) and docs/realtime.md.\n";
 
 [[noreturn]] void usage_error(const std::string& message) {
   std::fprintf(stderr, "ehservo-rt: error: %s\n%s", message.c_str(), kUsage);
@@ -151,6 +191,7 @@ Options parse(int argc, char** argv) {
     else if (a == "--excite") o.excite = value("--excite");
     else if (a == "--priority") o.priority = static_cast<int>(parse_number("--priority", value("--priority")));
     else if (a == "--period") o.period_s = parse_number("--period", value("--period"));
+    else if (a == "--wait-for-link") o.wait_for_link_s = parse_number("--wait-for-link", value("--wait-for-link"));
     else if (a == "--sim") o.sim = true;
     else if (a == "--require-rt") o.require_rt = true;
     else if (a == "--check-config") o.check_config = value("--check-config"), --given;
@@ -158,7 +199,7 @@ Options parse(int argc, char** argv) {
       std::printf("ehservo-rt %s\n", EHSERVO_VERSION);
       std::exit(0);
     } else if (a == "-h" || a == "--help") {
-      std::printf("%s", kUsage);
+      std::printf("%s%s", kUsage, kHelp);
       std::exit(0);
     } else
       usage_error("unknown argument '" + a + "'");
@@ -169,6 +210,8 @@ Options parse(int argc, char** argv) {
   }
   if (o.config.empty()) usage_error("--config is required");
   if (o.sim && !o.can.empty()) usage_error("give at most one of --can IFACE and --sim");
+  if (!(o.wait_for_link_s >= 0 && o.wait_for_link_s <= 3600)) usage_error("--wait-for-link must lie in [0, 3600] s");
+  if (o.sim && o.wait_for_link_s != 0) usage_error("--wait-for-link is for the bus: --sim has no CAN interface");
   if (!(o.duration_s > 0) || (o.duration_s > 86400 && o.duration_s != INFINITY))
     usage_error("--duration must lie in (0, 86400] s, or be inf");
   if (o.priority < 1 || o.priority > 99) usage_error("--priority must lie in [1, 99]");
@@ -263,6 +306,49 @@ bool plan_done(const Controller& controller, ehservo::Scalar t_run) {
   return e != nullptr && e->finished(t_run);
 }
 
+// The CAN interface up, waited for up to wait_s (polled every 100 ms, each
+// change of its state printed). Refused at once, what no wait can mend: an
+// interface that is not CAN, a name that cannot be one, the kernel's own
+// error, an absent interface on a kernel without CAN. Before any frame: a
+// stop signal meanwhile ends the process as it would any other (nothing has
+// been commanded yet). Empty, or what is wrong.
+std::string wait_for_link(const std::string& iface, double wait_s) {
+  using Kind = ehservo::LinkState::Kind;
+  timespec start{};
+  clock_gettime(CLOCK_MONOTONIC, &start);
+  auto elapsed = [&start] {
+    timespec now{};
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    return static_cast<double>(now.tv_sec - start.tv_sec) + 1e-9 * static_cast<double>(now.tv_nsec - start.tv_nsec);
+  };
+  auto hopeless = [](const ehservo::LinkState& s) {
+    return s.kind == Kind::kNotCan || s.kind == Kind::kInvalid || s.kind == Kind::kUnknown;
+  };
+  ehservo::LinkState link = ehservo::link_state(iface);
+  if (link.kind == Kind::kUp) return {};
+  if (hopeless(link) || (link.kind == Kind::kAbsent && !ehservo::can_support().empty()))
+    return ehservo::link_problem(iface, link);
+  if (wait_s > 0) {
+    std::printf("ehservo-rt: CAN interface %s is %s: waiting up to %g s for it to be up\n", iface.c_str(),
+                link.detail.c_str(), wait_s);
+    std::fflush(stdout);
+  }
+  while (elapsed() < wait_s) {
+    const timespec tick{0, 100 * 1000 * 1000};
+    nanosleep(&tick, nullptr);
+    const ehservo::LinkState now = ehservo::link_state(iface);
+    if (hopeless(now)) return ehservo::link_problem(iface, now);
+    if (now.kind == link.kind) continue;
+    link = now;
+    std::printf("ehservo-rt: CAN interface %s is %s after %.1f s\n", iface.c_str(), link.detail.c_str(), elapsed());
+    std::fflush(stdout);
+    if (link.kind == Kind::kUp) return {};
+  }
+  char waited[48] = "";
+  if (wait_s > 0) std::snprintf(waited, sizeof waited, " (waited %g s)", wait_s);
+  return ehservo::link_problem(iface, link) + waited;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -310,7 +396,8 @@ int main(int argc, char** argv) {
       ids.push_back(canopen::emcy_cob_id(static_cast<std::uint8_t>(d->node_id)));  // the devices' own EMCYs
       ids.push_back(canopen::sdo_response_cob_id(static_cast<std::uint8_t>(d->node_id)));  // configuration
     }
-    const std::string err = bus->open(interface, ids);
+    std::string err = wait_for_link(interface, opt.wait_for_link_s);
+    if (err.empty()) err = bus->open(interface, ids);
     if (!err.empty()) {
       std::fprintf(stderr, "ehservo-rt: error: CAN interface %s: %s\n", interface.c_str(), err.c_str());
       return kExitRuntimeError;

@@ -30,7 +30,10 @@ py::dict metrics_dict(const RunMetrics& m, bool diverged, Scalar diverged_at_s) 
   d["funnel_violation_share"] = value_or_none(m.funnel_violation_share);
   d["settle_time_s"] = value_or_none(m.settle_time_s);
   d["diverged"] = diverged;
-  // Beyond the README's columns: over the whole run.
+  // Beyond the README's columns: the window they cover, then over the whole run.
+  d["window_start_s"] = value_or_none(m.window_start_s);
+  d["window_end_s"] = value_or_none(m.window_end_s);
+  d["run_max_abs_e"] = value_or_none(m.run_max_abs_e);
   d["run_max_abs_u"] = value_or_none(m.run_max_abs_u);
   d["saturated_share"] = value_or_none(m.saturated_share);
   d["diverged_at_s"] = diverged ? py::object(py::float_(diverged_at_s)) : py::object(py::none());

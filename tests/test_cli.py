@@ -10,7 +10,9 @@ import pytest
 
 import ehservo
 from ehservo import cli, figures, report
-from ehservo.metrics import METRIC_KEYS
+from ehservo.metrics import METRIC_KEYS, RUN_KEYS
+
+CHECKOUT = Path(__file__).resolve().parents[1]
 
 CASE1 = str(ehservo.case_path(1))
 CASE2 = str(ehservo.case_path(2))
@@ -48,7 +50,11 @@ def test_reproduce_case2_json_schema(case2_run):
     assert doc["case"] == 2
     assert list(doc["controllers"]) == list(config.controller_keys)
     for key, record in doc["controllers"].items():
-        assert list(record) == ["label", *METRIC_KEYS]
+        assert list(record) == ["label", *METRIC_KEYS, *RUN_KEYS]
+        # the window the statistics cover, and the whole run's max|e|, travel with the record
+        assert record["window_end_s"] == config.duration_s
+        assert record["window_start_s"] == config.duration_s - config.to_dict()["metrics"]["window_s"]
+        assert record["run_max_abs_e"] >= record["max_abs_e"]
         assert record["label"] == config.label(key)
         assert record["diverged"] is False
         for metric in METRIC_KEYS[:7]:
@@ -84,7 +90,11 @@ def test_reproduce_case2_files(case2_run):
     # the printed table: a header and one row per controller
     for key in keys:
         assert any(line.startswith(f"{key} ") for line in stdout.splitlines())
+        row = next(line for line in stdout.splitlines() if line.startswith(f"{key} "))
+        assert "n/a" not in row.split()[-1]  # the last column, run max|e|, has its value
     assert "max|e|" in stdout
+    assert "  max|e| … RMS u over the window [5, 10) s; |e|>=rho, settle and run max|e| over the whole run\n" in stdout
+    assert "over the window [5, 10) s" in summary
 
 
 def test_table_formatting():
@@ -96,7 +106,11 @@ def test_table_formatting():
     assert lines[0] == "Case 9"
     assert "1.23e-05" in lines[-1] and "-2.00e-07" in lines[-1] and "n/a" in lines[-1]
     assert lines[-1].endswith("DIVERGED")
-    assert len({len(lines[1]), len(lines[3])}) == 1  # titles and rule line up
+    assert lines[1] == "max|e| … RMS u over the metrics window; |e|>=rho, settle and run max|e| over the whole run"
+    assert len({len(lines[2]), len(lines[4])}) == 1  # titles and rule line up
+    windowed = {"C1": {**metrics, "window_start_s": 5.0, "window_end_s": 10.0},
+                "PID": {**metrics, "window_start_s": 2.5, "window_end_s": 7.5}}
+    assert "each run's window (C1: [5, 10) s, PID: [2.5, 7.5) s)" in report.format_table(windowed)
 
 
 def test_simulate_with_set(tmp_path, capsys):
@@ -170,7 +184,7 @@ def test_config_error_lists_every_issue(tmp_path, capsys):
     issues = [line for line in err.splitlines() if line.startswith("  ")]
     assert any("controllers.C1.k1" in line for line in issues)
     assert any("rho0_m" in line for line in issues)
-    assert err.splitlines()[0] == f"ehservo: error: the scenario has {len(issues)} problems:"
+    assert err.splitlines()[0] == f"ehservo: error: {len(issues)} problems in {path}:"
     assert not (tmp_path / "out").exists()
 
 
@@ -257,3 +271,30 @@ def test_a_diverged_row_off_the_decimation_grid_is_left_out_of_the_csv(tmp_path,
     last = int(np.flatnonzero(~np.isnan(e))[-1])
     assert data[last, 0] == pytest.approx(0.014)  # sample 7, the last on the grid before sample 9
     assert np.allclose(np.diff(data[:, 0]), 0.014)
+
+
+def test_reproduce_names_the_scenario_file_of_the_checkout_it_ran(case2_run):
+    _, _, stdout = case2_run
+    assert f"  scenario {CHECKOUT / 'firmware_config' / 'cases' / 'case2.toml'}\n" in stdout
+
+
+@pytest.fixture
+def edited_case3():
+    """The checkout's case3.toml with its duration edited, put back however the test ends."""
+    path = CHECKOUT / "firmware_config" / "cases" / "case3.toml"
+    original = path.read_bytes()
+    assert b"\nduration_s = 10.0 " in original
+    try:
+        path.write_bytes(original.replace(b"\nduration_s = 10.0 ", b"\nduration_s = 7.25 ", 1))
+        yield path
+    finally:
+        path.write_bytes(original)
+
+
+def test_an_edited_scenario_of_the_checkout_is_what_a_case_number_runs(edited_case3):
+    # .venv holds the checkout, editable (scripts/setup.sh): a case number reads the working tree, not a copy
+    # installed at set-up; a new interpreter, as a user's next command would be
+    shown = subprocess.run([sys.executable, "-c", "import ehservo; c = ehservo.load_case(3); "
+                            "print(c.source, c.to_dict()['simulation']['duration_s'])"],
+                           capture_output=True, text=True, check=True, cwd="/")
+    assert shown.stdout.split() == [str(edited_case3), "7.25"]

@@ -124,3 +124,19 @@ def test_missing_file_is_a_config_error(tmp_path):
 def test_unknown_controller_is_a_key_error():
     with pytest.raises(KeyError, match="no controller 'C9'"):
         ehservo.simulate(ehservo.load_case(1), "C9")
+
+
+def test_a_bound_in_a_rig_file_is_named_with_its_line(tmp_path):
+    from ehservo import _core
+    from ehservo.scenarios import config_root
+
+    shipped = config_root() / "rig"
+    text = (shipped / "rig.toml").read_text()
+    bad = text.replace("heartbeat_period_s = 0.05", "heartbeat_period_s = -0.05", 1)
+    line = bad[:bad.index("heartbeat_period_s = -0.05")].count("\n") + 1
+    (tmp_path / "rig.toml").write_text(bad)
+    (tmp_path / "scenario.toml").write_text((shipped / "scenario.toml").read_text())
+    with pytest.raises(ehservo.ConfigError) as info:
+        _core.load_rig(str(tmp_path / "rig.toml"))
+    [(file, key, message)] = [i for i in info.value.issues if i[1] == "bus.heartbeat_period_s"]
+    assert message.endswith(f" (line {line})"), message

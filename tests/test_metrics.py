@@ -184,6 +184,26 @@ def assert_same_whole_run_u(result, config) -> None:
         assert result.metrics["saturated_share"] == pytest.approx(float(np.mean(~(np.abs(u) < limit))), abs=0.0)
 
 
+def test_a_result_carries_its_window_and_the_whole_runs_max_error():
+    # Case 1 starts 5 mm off the reference: its window's max |e| is a tenth of a millimetre, the run's 5 mm.
+    config = ehservo.load_case(1)
+    result = ehservo.simulate(config, "C1")
+    m = result.metrics
+    assert (m["window_start_s"], m["window_end_s"]) == pytest.approx((5.0, 10.0))
+    e = np.asarray(result.trace)[:, CH["e_m"]]
+    assert m["run_max_abs_e"] == float(np.max(np.abs(e[np.isfinite(e)])))
+    assert m["run_max_abs_e"] > 10 * m["max_abs_e"]
+    diverged = ehservo.simulate(ehservo.load_case(1, {"controllers.C1.k1": 1e5}), "C1", trace=False).metrics
+    assert diverged["diverged"]  # at 0.3 ms: its window is what it produced, ending where it stopped
+    assert diverged["window_start_s"] == 0.0
+    assert diverged["window_end_s"] == pytest.approx(diverged["diverged_at_s"] + 1e-4)
+    from ehservo.report import format_table
+    table = format_table({"C1": {**m, "label": "PPNARC"}})
+    assert table.splitlines()[0] == ("max|e| … RMS u over the window [5, 10) s; |e|>=rho, settle and run max|e| over "
+                                     "the whole run")
+    assert "run max|e|" in table.splitlines()[1]
+
+
 @pytest.mark.parametrize("case", [1, 2, 3])
 def test_stream_equals_trace_for_every_controller(case):
     config = ehservo.load_case(case)

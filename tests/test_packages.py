@@ -152,3 +152,56 @@ def test_the_unit_runs_the_instance_rig_file_unprivileged_and_never_restarts(unp
     verify = subprocess.run([shutil.which("systemd-analyze") or "systemd-analyze", "verify", "--man=no",
                              str(tmp_path / "ehservo-rt@rig.service")], capture_output=True, text=True)
     assert verify.returncode == 0 and not verify.stderr.strip(), verify.stderr
+
+
+def test_the_units_exposure_is_the_one_the_readme_and_the_unit_state(unpacked, tmp_path):
+    unit = tmp_path / "ehservo-rt@.service"
+    unit.write_text((unpacked["amd64"] / "lib/systemd/system/ehservo-rt@.service").read_text())
+    run = subprocess.run(["systemd-analyze", "security", "--offline=true", "--no-pager", str(unit)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    level, rating = re.search(r"Overall exposure level for \S+: ([0-9.]+) (\w+)", run.stdout).groups()
+    assert f"rates it {level} ({rating};" in unit.read_text()
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    assert f"`systemd-analyze security` rates the unit {level} ({rating})" in readme
+
+
+def _system_calls(filters: list[str]) -> set[str]:
+    """The system calls a unit's SystemCallFilter= lines allow: each adds its groups and calls, or with ~ takes them
+    away, in order; groups expanded by systemd-analyze itself."""
+    def expand(name: str, seen: set[str]) -> set[str]:
+        if not name.startswith("@"):
+            return {name}
+        if name in seen:
+            return set()
+        seen.add(name)
+        listed = subprocess.run(["systemd-analyze", "syscall-filter", "--no-pager", name], capture_output=True,
+                                text=True, check=True).stdout.splitlines()[1:]
+        return set().union(*(expand(n, seen) for n in (line.strip() for line in listed) if n and not n.startswith("#")))
+
+    allowed: set[str] = set()
+    for line in filters:
+        names = set().union(*(expand(n, set()) for n in line.lstrip("~").split()))
+        allowed = allowed - names if line.startswith("~") else allowed | names
+    return allowed
+
+
+def test_every_system_call_ehservo_rt_makes_is_one_the_unit_allows(tmp_path):
+    unit = (ROOT / "packaging/ehservo-rt@.service").read_text()
+    allowed = _system_calls(re.findall(r"^SystemCallFilter=(.*)$", unit, re.MULTILINE))
+    assert {"sched_setscheduler", "mlockall", "clock_nanosleep"} <= allowed
+    exe = shutil.which("ehservo-rt", path=str(Path(__import__("sys").executable).parent))
+    rig = ROOT / "firmware_config/rig/rig.toml"
+    used: set[str] = set()
+    # The loop with its telemetry thread, its real-time set-up and its end (software in the loop), then the link
+    # check on the bus's path (lo is refused: not CAN); -f: every thread.
+    for args in (["--sim", "--duration", "0.5", "--priority", "80", "--log", str(tmp_path / "t.csv")],
+                 ["--can", "lo", "--wait-for-link", "1"]):
+        trace = tmp_path / "strace.txt"
+        subprocess.run(["strace", "-f", "-qq", "-o", str(trace), exe, "--config", str(rig), *args],
+                       capture_output=True, text=True, timeout=120)
+        used |= set(re.findall(r"^(?:\d+ +)?(\w+)\(", trace.read_text(), re.MULTILINE))
+    assert {"clock_nanosleep", "ioctl", "socket", "rename"} <= used, sorted(used)
+    # What the CAN socket adds, which this kernel cannot make (SocketCanTransport: recv, send, poll)
+    used |= {"socket", "setsockopt", "bind", "fcntl", "recvfrom", "sendto", "poll", "ppoll"}
+    assert used - allowed == set(), sorted(used - allowed)

@@ -65,9 +65,10 @@ bool is(const CanFrame& f, int cob_id, int dlc) {
 
 // The faults `f` must latch, received at t by a node in `phase` whose last
 // tick was at `last_tick` (NaN before the first), which has sent `syncs`
-// SYNCs and began running with SYNC `running_since`.
+// SYNCs and began running with SYNC `running_since`, the valve having
+// reported ACTIVE since (`was_active`) or not.
 NodeFaultMask must_latch(const CanMap& m, const CanFrame& f, NodePhase phase, Scalar t, Scalar last_tick,
-                         std::uint64_t syncs, std::uint64_t running_since) {
+                         std::uint64_t syncs, std::uint64_t running_since, bool was_active) {
   if (f.error) {
     if (f.id & kCanErrorBusOff) return fault_bit(kFaultBusOff);
     if ((f.id & kCanErrorControllerProblem) && (f.data[1] & (kCanErrorRxPassive | kCanErrorTxPassive)))
@@ -79,9 +80,11 @@ NodeFaultMask must_latch(const CanMap& m, const CanFrame& f, NodePhase phase, Sc
   if (is(f, m.valve.device.tpdo_cob_id, 4)) {
     const cia408::ValveState s = cia408::decode_status(canopen::get_u16(f, 0));
     if (s == cia408::ValveState::kUnknown) must |= fault_bit(kFaultValveNotActive);
-    // running, anything but ACTIVE (HOLD too, but as the answer to the first running SYNC)
-    const bool first_answer = s == cia408::ValveState::kHold && syncs <= running_since + 1;
-    if (phase == NodePhase::kRunning && s != cia408::ValveState::kActive && !first_answer)
+    // running, anything but ACTIVE (HOLD too, but while it may predate the first ACTIVE: the answers to the
+    // first stale_sync_periods running SYNCs, until the valve has reported ACTIVE)
+    const bool may_predate = s == cia408::ValveState::kHold && !was_active &&
+                             syncs <= running_since + static_cast<std::uint64_t>(m.bus.stale_sync_periods);
+    if (phase == NodePhase::kRunning && s != cia408::ValveState::kActive && !may_predate)
       must |= fault_bit(cia408::is_fault(s) ? kFaultValveReported : kFaultValveNotActive);
     const Scalar spool = cia408::spool_value(canopen::get_i16(f, 2), m.valve.full_scale_command);
     if (!(std::abs(spool) <= m.valve.plausible_spool_max * m.valve.full_scale_command))
@@ -214,9 +217,14 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   devices.process_data = true;
   StartupOracle startup;
   std::uint64_t running_since = 0;
+  bool was_active = false;  // since running_since
   auto feed = [&](const CanFrame& f) {
-    const NodeFaultMask must = must_latch(m, f, node.phase(), t, last_tick, node.counters().syncs, running_since);
+    const NodeFaultMask must =
+        must_latch(m, f, node.phase(), t, last_tick, node.counters().syncs, running_since, was_active);
     startup.fed(m, f, node.phase() == NodePhase::kRunning);
+    if (node.phase() == NodePhase::kRunning && is(f, m.valve.device.tpdo_cob_id, 4) &&
+        cia408::decode_status(canopen::get_u16(f, 0)) == cia408::ValveState::kActive)
+      was_active = true;
     node.receive(f, t);
     require((node.faults() & must) == must, "a frame that must latch a fault did");
   };
@@ -258,7 +266,10 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
       out.clear();
       node.tick(t, out);
       last_tick = t;
-      if (!was_running && node.phase() == NodePhase::kRunning) running_since = node.counters().syncs - 1;
+      if (!was_running && node.phase() == NodePhase::kRunning) {
+        running_since = node.counters().syncs - 1;
+        was_active = false;
+      }
       require((node.faults() & must) == must, "a tick after a stall latches the stall");
       require(out.size() <= kNodeFramesCapacity, "at most 8 frames per tick");
       require(node.counters().dropped == 0, "no frame is ever dropped");

@@ -14,7 +14,6 @@ using ehservo_test::rel;
 
 namespace {
 
-constexpr double kPi = 3.141592653589793;
 
 // Table 1 with every rig option and unmodelled term off (the struct's
 // defaults), the "plain plant" of model (6).

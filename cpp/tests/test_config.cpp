@@ -201,14 +201,12 @@ TEST_CASE("config: a negative mass or area is rejected, naming the key") {
               "controller_model.area_a2_m2", "must be > 0");
 }
 
-TEST_CASE("config: rho0_m <= rho_inf_m is rejected for every controller that has it") {
+TEST_CASE("config: rho0_m <= rho_inf_m is rejected, once for a base and the controllers that copy it") {
   const LoadResult r = load_edited(replaced(case1_text(), "rho_inf_m = 0.0002", "rho_inf_m = 0.01"));
   check_rejected(r);
   CHECK_ISSUE(r, "controllers.C1.performance.rho0_m", "must be > rho_inf_m");
-  // C2 and C3 inherit C1's performance function through `base`.
-  CHECK_ISSUE(r, "controllers.C2.performance.rho0_m", "must be > rho_inf_m");
-  CHECK_ISSUE(r, "controllers.C3.performance.rho0_m", "must be > rho_inf_m");
-  CHECK(r.issues.size() == 3);
+  // C2 and C3 inherit C1's performance function through `base`: C1's problem, reported there alone.
+  CHECK(r.issues.size() == 1);
   CHECK_ISSUE(load_edited(replaced(case1_text(), "rho_inf_m = 0.0002", "rho_inf_m = 0.02")),
               "controllers.C1.performance.rho0_m", "must be > rho_inf_m");
 }
@@ -362,4 +360,74 @@ TEST_CASE("config: the output options simulation.trace and trace_every may be le
   REQUIRE(r.issues.empty());
   CHECK(r.config->simulation.trace);
   CHECK(r.config->simulation.trace_every == 1);
+}
+
+TEST_CASE("config: a plant step outside RK4's stability region is refused, naming the substeps that would do") {
+  // Case 1 with a 960 Hz spool at 1 kHz: two substeps (500 µs) cannot hold the spool.
+  const ConfigOverrides loop = {{"simulation.controller_period_s", "1e-3"}, {"plant.valve.spool_dynamics", "true"},
+                                {"plant.valve.spool_natural_frequency_rad_s", "6031.9"}};
+  ConfigOverrides two = loop;
+  two.push_back({"simulation.plant_substeps", "2"});
+  const LoadResult r = load_edited(case1_text(), two);
+  CHECK_ISSUE(r, "simulation.plant_substeps", "outside RK4's stability region for the spool");
+  const ConfigIssue* issue = find_issue(r, "simulation.plant_substeps");
+  REQUIRE(issue != nullptr);
+  const std::string marker = "plant_substeps = ";
+  const auto at = issue->message.rfind(marker);
+  REQUIRE(at != std::string::npos);
+  const int needed = std::stoi(issue->message.substr(at + marker.size()));
+  CHECK(issue->message.find(std::to_string(needed) + " or more would do") != std::string::npos);
+  ConfigOverrides enough = loop, one_short = loop;
+  enough.push_back({"simulation.plant_substeps", std::to_string(needed)});
+  one_short.push_back({"simulation.plant_substeps", std::to_string(needed - 1)});
+  const LoadResult ok = load_edited(case1_text(), enough);
+  INFO("issues:\n", all_issues(ok));
+  CHECK(ok.config.has_value());
+  CHECK_ISSUE(load_edited(case1_text(), one_short), "simulation.plant_substeps", "or more would do");
+  // The shipped step of Case 1 (100 µs, no spool) is far inside.
+  CHECK(load_case_file(kCases + "case1.toml").issues.empty());
+}
+
+TEST_CASE("config: a near miss is answered with the closest key, and a base's mistake is reported once") {
+  // k1 misspelt in C1, which C2 and C3 copy (base = "C1"): one issue, at C1, with its line and the key meant.
+  const std::string text = replaced(case1_text(), "k1 = ", "kl = ");
+  const LoadResult r = load_edited(text);
+  INFO("issues:\n", all_issues(r));
+  CHECK_ISSUE(r, "controllers.C1.kl", "unknown key (line " + std::to_string(line_of(text, "kl = ")) +
+                                          "); did you mean 'k1'?");
+  for (const ConfigIssue& i : r.issues) CHECK(i.key.rfind("controllers.C1.", 0) == 0);
+  // The missing k1 is C1's as well, once; the copies inherit nothing to report.
+  CHECK_ISSUE(r, "controllers.C1.k1", "missing key");
+  CHECK(r.issues.size() == 2);
+  // In a nested table, and no suggestion where nothing is near.
+  CHECK_ISSUE(load_edited(replaced(case1_text(), "gain_a = 2.0\n", "gain_a = 2.0\nslope_bb = 1.0\n")),
+              "controllers.C1.network.activation.slope_bb", "did you mean 'slope_b'?");
+  const LoadResult far = load_edited(replaced(case1_text(), "mass_kg = 100.0\n", "mass_kg = 100.0\nzzzz = 1\n"));
+  CHECK_ISSUE(far, "plant.zzzz", "unknown key");
+  CHECK(find_issue(far, "plant.zzzz", "did you mean") == nullptr);
+  // A copy's own mistake stays its own.
+  CHECK_ISSUE(load_edited(replaced(case1_text(), "label = \"PPARC\"\n", "label = \"PPARC\"\nadaptaton = false\n")),
+              "controllers.C2.adaptaton", "did you mean 'adaptation'?");
+}
+
+TEST_CASE("config: a bound a base breaks is reported once, at the base, with its line, and a copy's own at the copy") {
+  // k1 out of its bound in C1 (a value that reads, so validation finds it), which C2 and C3 copy.
+  const std::string text = replaced(case1_text(), "k1 = 18.0", "k1 = -18.0");
+  const LoadResult r = load_edited(text);
+  INFO("issues:\n", all_issues(r));
+  REQUIRE(r.issues.size() == 1);
+  CHECK(r.issues[0].key == "controllers.C1.k1");
+  CHECK(r.issues[0].message == "-18 must be >= 0 (line " + std::to_string(line_of(text, "k1 = -18.0")) + ")");
+  // C2 setting its own bad k1 beside C1's: both, each at its own line.
+  const std::string own = replaced(text, "base = \"C1\"\nlabel = \"PPARC\"\n",
+                                   "base = \"C1\"\nlabel = \"PPARC\"\nk1 = -18.0\n");
+  const LoadResult both = load_edited(own);
+  INFO("issues:\n", all_issues(both));
+  REQUIRE(both.issues.size() == 2);
+  CHECK_ISSUE(both, "controllers.C1.k1", "(line " + std::to_string(line_of(own, "k1 = -18.0")) + ")");
+  CHECK_ISSUE(both, "controllers.C2.k1", "must be >= 0 (line " + std::to_string(line_of(own, "label = \"PPARC\"\nk1") + 1) + ")");
+  // A nested bound outside any controller gets its line too.
+  const std::string nested = replaced(case1_text(), "mass_kg = 100.0", "mass_kg = -100.0");
+  CHECK_ISSUE(load_edited(nested), "plant.mass_kg",
+              "must be > 0 (line " + std::to_string(line_of(nested, "mass_kg = -100.0")) + ")");
 }

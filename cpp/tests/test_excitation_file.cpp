@@ -104,6 +104,15 @@ TEST_CASE("excitation.toml: an amplitude that cannot fit the window is refused b
 TEST_CASE("excitation.toml: each bad envelope value is named") {
   CHECK_REFUSED(load(plan_text(), {{"envelope.margin_m", "0.1"}}), "envelope.margin_m", "leaves no window");
   CHECK_REFUSED(load(plan_text(), {{"envelope.margin_m", "0.0"}}), "envelope.margin_m", "> 0");
+  // The stopping distance at 0.25 m/s: 2 ms of periods and 11.4 ms of the 80 Hz spool's closing (3.35 mm), and
+  // 1.79 mm on the oil spring at its softest 22.2 Hz: 5.13 mm.
+  CHECK_REFUSED(load(plan_text(), {{"envelope.margin_m", "0.005"}}), "envelope.margin_m",
+                "less than the stopping distance at velocity_max_m_s = 0.25 m/s: 0.00513");
+  const ExcitationLoadResult just = load(plan_text(), {{"envelope.margin_m", "0.0052"}});
+  INFO(issues_of(just));
+  CHECK(just.issues.empty());
+  CHECK_REFUSED(load(plan_text(), {{"envelope.velocity_max_m_s", "1.5"}}), "envelope.margin_m",
+                "less than the stopping distance at velocity_max_m_s = 1.5 m/s");
   CHECK_REFUSED(load(plan_text(), {{"envelope.end_stop_max_m", "0.5"}}), "envelope.end_stop_max_m",
                 "position sensor's plausible range");
   CHECK_REFUSED(load(plan_text(), {{"envelope.pressure_max_pa", "5e7"}}), "envelope.pressure_max_pa",

@@ -11,10 +11,10 @@ using ehservo::evaluate;
 using ehservo::Reference;
 using ehservo::TrajectoryKind;
 using ehservo::TrajectoryParams;
+using ehservo::kPi;
 
 namespace {
 
-constexpr double kPi = 3.141592653589793;
 
 TrajectoryParams trajectory(TrajectoryKind kind, double A, double w, double tau, double offset) {
   TrajectoryParams p;

@@ -30,9 +30,15 @@ settle_time_s
     diverged run) or the scenario has no performance function. A run whose
     |e| only dips below ρ∞ near the end "settles" then: read it with max_abs_e.
 
-run_max_abs_u, saturated_share, diverged_at_s
+window_start_s, window_end_s
+    The window the statistics above cover, [start, end) in seconds: a table
+    or summary prints it with them (``max_abs_e`` is the window's, not the
+    run's).
+run_max_abs_e, run_max_abs_u, saturated_share, diverged_at_s
     Beyond the README's columns (``SimulationResult.metrics`` has them after
-    METRIC_KEYS): over the whole run, the largest |u| and the share of the
+    METRIC_KEYS): over the whole run, the largest |e| (the start's transient
+    included: Case 1's is its 5 mm initial error, where its window's is
+    0.1 mm) and |u| and the share of the
     samples whose u is at or beyond the valve's rated input
     ``plant.valve.saturation_v``, whether or not the plant clips it (a
     non-finite u counts as saturated); when a diverged run stopped (None if
@@ -59,3 +65,7 @@ METRIC_KEYS = (
     "diverged",
 )
 """Keys of SimulationResult.metrics, in the order reports print them."""
+
+RUN_KEYS = ("window_start_s", "window_end_s", "run_max_abs_e", "run_max_abs_u", "saturated_share")
+"""After METRIC_KEYS in every record a report writes (caseN.json, the tables): the window METRIC_KEYS' statistics
+cover, then the whole run's."""

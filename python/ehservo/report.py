@@ -22,6 +22,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("rms_u", "RMS u", "V"),
     ("funnel_violation_share", "|e|>=rho", "-"),
     ("settle_time_s", "settle", "s"),
+    ("run_max_abs_e", "run max|e|", "m"),
 )
 
 _KEY_WIDTH = 4
@@ -78,15 +79,34 @@ def format_table(controllers: Mapping[str, Mapping], title: Optional[str] = None
     keys = list(controllers)
     labels = [str(m.get("label", "")) for m in controllers.values()]
     lines = [title] if title else []
+    lines.append(window_line(controllers))
     lines.append(table_header(keys, labels))
     lines += [table_row(k, lab, controllers[k], keys, labels) for k, lab in zip(keys, labels)]
     return "\n".join(lines)
 
 
+def window_line(controllers: Mapping[str, Mapping]) -> str:
+    """What the columns cover: the metrics window (each run's, where the runs' differ: a diverged run's ends
+    where it stopped) and the whole run."""
+    spans = {(m.get("window_start_s"), m.get("window_end_s")) for m in controllers.values()}
+    spans.discard((None, None))
+    if not spans:
+        where = "the metrics window"
+    elif len(spans) == 1:
+        (a, b), = spans
+        where = f"the window [{a:g}, {b:g}) s"
+    else:
+        where = "each run's window (" + ", ".join(
+            f"{k}: [{m['window_start_s']:g}, {m['window_end_s']:g}) s" for k, m in controllers.items()
+            if m.get("window_start_s") is not None) + ")"
+    return f"max|e| … RMS u over {where}; |e|>=rho, settle and run max|e| over the whole run"
+
+
 def markdown_table(controllers: Mapping[str, Mapping]) -> str:
-    """The same table as format_table, in GitHub markdown."""
+    """The same table as format_table, in GitHub markdown, under the line that says what it covers."""
     head = ["key", "controller"] + [f"{t} ({u})" for _, t, u in COLUMNS] + ["diverged"]
-    lines = ["| " + " | ".join(h.replace("|", "\\|") for h in head) + " |",
+    lines = [window_line(controllers).replace("|", "\\|"), "",
+             "| " + " | ".join(h.replace("|", "\\|") for h in head) + " |",
              "|" + "---|" * 2 + "---:|" * len(COLUMNS) + "---|"]
     for key, m in controllers.items():
         cells = [key, str(m.get("label", ""))] + [format_value(m.get(k)) for k, _, _ in COLUMNS]
@@ -128,6 +148,7 @@ METRIC_NOTES = (
     "|e|>=rho: over the whole run, the share of samples at which the controller's funnel rho(t) is "
     "defined and |e| >= rho; n/a for controllers without a funnel.",
     "settle: the time after which |e| stays below C1's rho_inf to the end of the run; n/a if it never does.",
+    "run max|e|: the largest |e| of the whole run, the start's transient included (max|e| is the window's).",
     "Trace CSVs keep one row per k controller samples (k in their header comment), at most 20000 rows; "
     "figures are drawn from the full-rate traces.",
 )

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import tomllib
 from pathlib import Path
 from typing import Callable, TextIO
@@ -131,7 +132,7 @@ def tuned_scenario(case: int, key: str) -> Path:
     return config_root() / "cases" / "tuned" / f"case{case}_{key}_1khz_delay1.toml"
 
 
-def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED) -> list[dict]:
+def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progress: TextIO | None = None) -> list[dict]:
     """Median, p95 and worst max |e| and the clean share of each controller over the same `plants` plants
     (robustness.plants' default distributions): the README's table (``table = "loops"``: the three loops of
     the module docstring), then what separates them (``table = "parts"``: the paper's gains with a noiseless
@@ -174,7 +175,8 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED) -> list
     rows = []
     for table, loop, keys, plants_for in loops:
         for key in keys:
-            (stats,) = statistics(run_plants(client, plants_for(key), plants, [key]), [key])
+            runs = run_plants(client, plants_for(key), plants, [key], progress=progress, label=f"{loop}: {key}")
+            (stats,) = statistics(runs, [key])
             rows.append({"table": table, "loop": loop, **stats})
     return rows
 
@@ -238,14 +240,16 @@ def _markdown(study: dict) -> str:
 
 
 def robustness_table(rows: list[dict]) -> str:
-    """The README's table: one row per loop, per controller its median / p95 / worst max |e| and clean share."""
+    """The README's table: one row per loop, per controller its median / p95 / worst max |e|, clean share and
+    (for a controller with a funnel) the share of plants whose funnel held."""
     keys = list(dict.fromkeys(r["controller"] for r in rows))
     labels = {r["controller"]: r["label"] for r in rows}
 
     def e(x):
         return "div." if x == float("inf") else _fmt(x)
 
-    head = "| loop | " + " | ".join(f"{labels[k]}: median / p95 / worst max \\|e\\| (m), clean" for k in keys) + " |"
+    head = ("| loop | " + " | ".join(f"{labels[k]}: median / p95 / worst max \\|e\\| (m), clean, funnel held"
+                                     for k in keys) + " |")
     lines = [head, "|---|" + "---|" * len(keys)]
     for loop in dict.fromkeys(r["loop"] for r in rows):
         cells = []
@@ -254,8 +258,9 @@ def robustness_table(rows: list[dict]) -> str:
             if r is None:
                 cells.append("")
                 continue
+            held = "—" if r.get("funnel_held_share") is None else f"{r['funnel_held_share']:.0%}"
             cells.append(f"{e(r['median_max_abs_e'])} / {e(r['p95_max_abs_e'])} / {e(r['worst_max_abs_e'])}, "
-                         f"{r['clean_share']:.0%}")
+                         f"{r['clean_share']:.0%}, {held}")
         lines.append(f"| {loop} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -274,10 +279,12 @@ def run_all(out_dir: Path, log: TextIO, client=None, plants: int = 1000) -> dict
     study = {}
     for name, fn in STUDIES.items():
         print(f"study: {name} …", file=log, flush=True)
+        started = time.perf_counter()
         study[name] = fn()
+        print(f"study: {name} done in {time.perf_counter() - started:.0f} s", file=log, flush=True)
     if client is not None:
         print(f"study: robustness over {plants} plants …", file=log, flush=True)
-        study["robustness"] = robustness_study(client, plants)
+        study["robustness"] = robustness_study(client, plants, progress=log)
     # Written under temporary names and renamed, so a failure leaves no half file.
     for name, text in (("study.json", json.dumps(study, indent=2) + "\n"), ("study.md", _markdown(study))):
         partial = out_dir / f".{name}.partial"

@@ -62,7 +62,8 @@ def _print_config_error(exc: BaseException, err: TextIO) -> None:
     if not issues:
         err.write(f"{PROG}: error: {exc}\n")
         return
-    err.write(f"{PROG}: error: the scenario has {len(issues)} problem{'s' if len(issues) != 1 else ''}:\n")
+    files = ", ".join(dict.fromkeys(str(file) for file, _, _ in issues))
+    err.write(f"{PROG}: error: {len(issues)} problem{'s' if len(issues) != 1 else ''} in {files}:\n")
     for file, key, message in issues:
         err.write(f"  {file}: {key}: {message}\n")
 

@@ -17,7 +17,7 @@ import ehservo
 from ehservo import figures, paper, report
 from ehservo.cli.common import UsageError
 from ehservo.staging import staged
-from ehservo.metrics import METRIC_KEYS
+from ehservo.metrics import METRIC_KEYS, RUN_KEYS
 from ehservo.scenarios import toml_literal
 
 MAX_CSV_ROWS = 20000
@@ -58,9 +58,10 @@ def _json_override(value):
 
 
 def controller_record(result) -> dict:
-    """caseN.json's entry of one controller: its label, then the metrics (computed as the run went)."""
+    """caseN.json's entry of one controller: its label, then the metrics (computed as the run went): the
+    window's, the window itself, the whole run's."""
     record = {"label": result.label}
-    record.update({k: _json_value(result.metrics[k]) for k in METRIC_KEYS})
+    record.update({k: _json_value(result.metrics[k]) for k in (*METRIC_KEYS, *RUN_KEYS)})
     return record
 
 
@@ -125,6 +126,7 @@ def run_job(job: Job, staging: Path, out: TextIO) -> report.Section:
         records[key] = controller_record(result)
         out.write(report.table_row(key, label, records[key], job.keys, labels) + "\n")
         out.flush()
+    out.write(f"  {report.window_line(records)}\n")
 
     document: dict = {"case": job.case} if job.case is not None else {
         "scenario": config.name, "source": config.source,

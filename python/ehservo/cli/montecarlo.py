@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import TextIO
@@ -27,6 +28,10 @@ def add_parser(subparsers) -> None:
     plant_set_arguments(mc, "sample i depends on (seed, i) alone (default 1)")
     mc.add_argument("--controller", action="append", metavar="KEY",
                     help="controller to run (repeatable; default: all)")
+    mc.add_argument("--explain-tail", type=int, default=0, metavar="K",
+                    help="for each controller, the drawn values its worst plants share and its K worst plants run "
+                    "again with one change each (delay, valve, βe, noise, disturbance, networks, transformation): "
+                    "tables in summary.md, DIR/tail_<KEY>.png (default 0: none; at most 50)")
     mc.add_argument("--threads", type=int, default=1,
                     help="threads of the C++ batch runner per Dask task (default 1)")
     cluster_arguments(mc)
@@ -37,12 +42,16 @@ def add_parser(subparsers) -> None:
 def run(args, out: TextIO) -> int:
     from ehservo.cluster import ClusterError, dask_client
     from ehservo.robustness import report as mc_report
+    from ehservo.robustness import tail
     from ehservo.robustness.runner import run_plants
 
     if not 1 <= args.samples <= MAX_SAMPLES:
         raise UsageError(f"--samples must lie in [1, {MAX_SAMPLES:,}], got {args.samples}")
     if not 1 <= args.threads <= 256:
         raise UsageError(f"--threads must lie in [1, 256], got {args.threads}")
+    if not 0 <= args.explain_tail <= min(50, args.samples):
+        raise UsageError(f"--explain-tail must lie in [0, {min(50, args.samples)}] (50 at most, and no more than "
+                         f"--samples), got {args.explain_tail}")
     workers = cluster_options(args.workers)
     path = scenario_file(args.scenario)
     out_dir = check_out_dir(args.out)
@@ -55,23 +64,47 @@ def run(args, out: TextIO) -> int:
     started = time.perf_counter()
     try:
         with dask_client(workers, args.scheduler) as client:
-            rows = run_plants(client, plants, args.samples, keys, threads=args.threads, progress=sys.stderr)
+            rows = run_plants(client, plants, args.samples, keys, threads=args.threads, progress=sys.stderr,
+                              label="montecarlo")
     except ClusterError as exc:
         raise UsageError(str(exc)) from None
     elapsed = time.perf_counter() - started
     stats = mc_report.statistics(rows, keys)
     out.write("\n".join(mc_report.statistics_table(stats)) + "\n")
+    tails = {}
+    explained = list(zip(keys, stats)) if args.explain_tail else []
+    for k, st in explained:
+        mine = [r for r in rows if r["controller"] == k]
+        worst = tail.worst_samples(mine, args.explain_tail)
+        out.write(f"explaining {k}'s tail: its {len(worst)} worst plants, each run again with one change\n")
+        out.flush()
+        ablated = tail.ablate(plants, k, worst, args.threads)
+        tails[k] = (worst, ablated, tail.markdown(k, st["label"], mine, tail.association(mine), ablated,
+                                                  st["p95_max_abs_e"]))
     with staged(out_dir) as (staging, written):
         mc_report.write_parquet(staging / "runs.parquet", rows)
         title = f"Monte Carlo: {base.name}, {args.samples} plants"
         pngs = [mc_report.distribution_figure(rows, keys, staging / "max_error.png", title).name]
         pngs += [mc_report.worst_figure(rows, k, staging / f"worst_{k}.png", title).name for k in keys]
+        extra = []
+        for k, (worst, ablated, lines) in tails.items():
+            # the worst plant again, with each change that brought it into the bulk (or the best one)
+            p95 = next(st["p95_max_abs_e"] for st in stats if st["controller"] == k)
+            mine = [r for r in ablated if r.sample == worst[0] and r.change != "as drawn"]
+            fixed = [r.change for r in mine if not r.diverged and r.max_abs_e <= p95] or \
+                [min(mine, key=lambda r: r.max_abs_e if not r.diverged else math.inf).change]
+            changes = tail.ablations(base.to_dict(), k)
+            png = tail.worst_figure(plants, k, worst[0], {c: changes[c] for c in fixed}, staging / f"tail_{k}.png",
+                                    title).name
+            extra += [*lines, f"![{png}]({png})", ""]
         setup = [f"scenario `{shown(path)}`" + (f", overrides {', '.join(f'`{k} = {toml_literal(v)}`' for k, v in plants.overrides)}"
                                                 if plants.overrides else ""),
                  f"{args.samples} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, margin "
                  f"{plants.margin:g} (distributions: `ehservo.robustness.plants`)",
+                 mc_report.window_of(rows),
                  f"{len(rows)} runs in {elapsed:.1f} s on {where} ({len(rows) / elapsed:.0f} runs/s)",
                  "every run: `runs.parquet`, one row per (sample, controller)"]
-        (staging / "summary.md").write_text(mc_report.summary_markdown(title, setup, stats, pngs), encoding="utf-8")
+        (staging / "summary.md").write_text(mc_report.summary_markdown(title, setup, stats, pngs, extra),
+                                            encoding="utf-8")
     out.write(f"wrote {len(written)} files to {out_dir} in {time.perf_counter() - started:.1f} s\n")
     return 0

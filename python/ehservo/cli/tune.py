@@ -13,11 +13,16 @@ from ehservo.staging import staged
 from ehservo.scenarios import toml_literal
 
 
+def tuning_statistics() -> tuple:
+    from ehservo.robustness.tuning import STATISTICS
+    return STATISTICS
+
+
 def add_parser(subparsers) -> None:
     tu = subparsers.add_parser("tune", help="a controller's gains by Optuna over a fixed Monte Carlo set of plants",
                                description="Searches one controller's gains (TPE, seeded; ranges in "
-                               "ehservo.robustness.tuning) for the least 95th-percentile max |e| over a fixed set of "
-                               "plants at the period and delay given, trials on Dask; writes DIR/tuned.toml (the "
+                               "ehservo.robustness.tuning) for the least 95th-percentile (or worst, or CVaR) max |e| "
+                               "over a fixed set of plants at the period and delay given, trials on Dask; writes DIR/tuned.toml (the "
                                "scenario with the tuned gains), DIR/trials.csv, DIR/history.png, DIR/importance.png, "
                                "DIR/summary.md.")
     tu.add_argument("scenario", metavar="SCENARIO", help="a case number (1, 2, 3) or a scenario file")
@@ -30,6 +35,17 @@ def add_parser(subparsers) -> None:
     tu.add_argument("--max-saturated", type=float, default=0.01, metavar="SHARE",
                     help="share of samples |u| may spend at the valve's rated input before a run is penalised "
                     "(default 0.01)")
+    tu.add_argument("--objective", choices=tuning_statistics(), default="p95",
+                    help="the statistic of max |e| over the plants: p95 (default), worst (the worst plant), cvar "
+                    "(the mean of the worst --tail-share)")
+    tu.add_argument("--tail-share", type=float, default=0.1, metavar="SHARE",
+                    help="cvar: the share of worst plants it averages (default 0.1)")
+    tu.add_argument("--funnel-weight", type=float, default=0.0, metavar="M",
+                    help="metres added to a run's max |e| per unit share of its samples outside the funnel "
+                    "(default 0: not counted)")
+    tu.add_argument("--transformation", action="append", choices=("linear", "barrier"), default=[],
+                    help="PPNARC's error transformation: once to fix it, twice (linear and barrier) to search it "
+                    "(default: the scenario's)")
     tu.add_argument("--storage", metavar="URL", help="Optuna storage to resume from, e.g. sqlite:///study.db")
     tu.add_argument("--study-name", metavar="NAME", help="the study's name in the storage (default: scenario-KEY)")
     cluster_arguments(tu)
@@ -57,6 +73,12 @@ def run(args, out: TextIO) -> int:
         folder = Path(args.storage[len("sqlite:///"):]).parent
         if not folder.is_dir():
             raise UsageError(f"--storage {args.storage}: folder {folder} does not exist")
+    try:
+        objective = tuning.Objective(args.objective, args.tail_share, args.funnel_weight, args.max_saturated)
+    except tuning.TuningError as exc:
+        flag = ("--tail-share" if "tail share" in str(exc) else "--funnel-weight" if "funnel" in str(exc)
+                else "--objective")
+        raise UsageError(f"{flag}: {exc}") from None
     workers = cluster_options(args.workers)
     path = scenario_file(args.scenario)
     out_dir = check_out_dir(args.out)
@@ -69,32 +91,32 @@ def run(args, out: TextIO) -> int:
         raise UsageError(f"--period {args.period:g} --delay {args.delay}: {exc}") from None
     plants, base = plant_set(args, path, {**file_overrides, **loop})
     key = check_controllers(base, [args.controller])[0]
+    spec = base.to_dict()["controllers"][key]
     try:
-        tuning.search_space(base.to_dict()["controllers"][key], args.period)
+        tuning.search_space(spec, args.period)
     except tuning.TuningError as exc:
         raise UsageError(f"--controller {key}: {exc}") from None
+    if args.transformation and spec["type"] != "ppnarc":
+        raise UsageError(f"--transformation: controller {key} ({spec['type']}) has no error transformation")
     where = args.scheduler or f"a LocalCluster of {workers} workers"
     out.write(f"tuning {key} ({base.label(key)}) of {path} at {args.period:g} s with {args.delay} period(s) of "
-              f"delay: {args.trials} trials of {args.plants} plants (seed {plants.seed}), on {where}\n")
+              f"delay: {args.trials} trials of {args.plants} plants (seed {plants.seed}), objective the "
+              f"{objective.describe()}, on {where}\n")
     out.flush()
     started = time.perf_counter()
-
-    def progress(number: int, value: float, best: float) -> None:
-        out.write(f"  trial {number}: {value:.4g} (best {best:.4g}), {time.perf_counter() - started:.0f} s\n")
-        out.flush()
-
     try:
         with dask_client(workers, args.scheduler) as client:
-            result = tuning.tune(client, plants, args.plants, key, args.trials, args.seed,
-                                 max_saturated_share=args.max_saturated, storage=args.storage,
-                                 study_name=args.study_name, progress=progress)
+            result = tuning.tune(client, plants, args.plants, key, args.trials, args.seed, objective=objective,
+                                 transformations=args.transformation, storage=args.storage,
+                                 study_name=args.study_name, progress=out)
     except (ClusterError, tuning.TuningError) as exc:
         raise UsageError(str(exc)) from None
     tuned = ehservo.load_case_text(plants.text, plants.name, {**dict(plants.overrides), **result.overrides})
     header = (f"{base.name} with {key}'s gains tuned by `ehservo tune` (ehservo {ehservo.__version__}): "
               f"{args.trials} trials, {args.plants} plants of seed {plants.seed}, margin {plants.margin:g}, "
-              f"drawn {', '.join(plants.vary)}; period {args.period:g} s, delay {args.delay}. Objective "
-              f"{result.start_value:.4g} with the file's gains, {result.best_value:.4g} tuned.\n"
+              f"drawn {', '.join(plants.vary)}; period {args.period:g} s, delay {args.delay}. Objective (the "
+              f"{objective.describe()}) {result.start_value:.4g} with the file's gains, {result.best_value:.4g} "
+              f"tuned.\n"
               f"Source: {shown(path)}"
               + ("".join(f"\nOverride: {k} = {toml_literal(v)}" for k, v in file_overrides.items())))
     with staged(out_dir) as (staging, written):
@@ -103,7 +125,9 @@ def run(args, out: TextIO) -> int:
         tuning.write_plots(staging, result)
         setup = [f"scenario `{shown(path)}`, controller {key} ({base.label(key)}), period {args.period:g} s, delay "
                  f"{args.delay}", f"{args.plants} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, "
-                 f"margin {plants.margin:g}", f"{len(result.trials)} trials (TPE, seed {args.seed}) in "
+                 f"margin {plants.margin:g}", f"objective: the {objective.describe()}"
+                 + (f"; error transformation {' or '.join(args.transformation)}" if args.transformation else ""),
+                 f"{len(result.trials)} trials (TPE, seed {args.seed}) in "
                  f"{time.perf_counter() - started:.0f} s on {where}",
                  "`tuned.toml`: the scenario with the tuned gains; `trials.csv`: every trial"]
         (staging / "summary.md").write_text(tuning.summary_markdown(f"Tuning {key} of {base.name}", setup, result),

@@ -153,6 +153,21 @@ inline void validate_excitation(Validator& v, ExcitationConfig& c, const RigConf
   if (!(width > 0))
     v.fail("envelope.margin_m", format_real(c.margin_m) + " leaves no window between the end stops [" +
                                     format_real(c.end_stop_min_m) + ", " + format_real(c.end_stop_max_m) + "]");
+  // The margin must hold the stopping distance at the velocity cap: the breach is seen in a sample one period
+  // old and the centred command reaches the valve one period later, the spool closes within its 2 % settling
+  // time 4/(ζ·ω_v), and the closed chambers then stop the mass within v/ω_h (an undamped oil spring, at the
+  // window's softest point). The rig scenario's valve and cylinder are the model of the machine being excited.
+  const CylinderParams& plant = rig.scenario.plant;
+  Scalar softest_rad_s = plant.hydraulic_natural_frequency_rad_s(e.position_min_m);
+  for (int i = 1; width > 0 && i <= 64; ++i)
+    softest_rad_s = std::min(softest_rad_s, plant.hydraulic_natural_frequency_rad_s(e.position_min_m + width * i / 64));
+  const Scalar spool_close_s = 4 / (plant.valve.spool_damping_ratio * plant.valve.spool_natural_frequency_rad_s);
+  const Scalar stopping_m = e.velocity_max_m_s * (2 * T + spool_close_s) + e.velocity_max_m_s / softest_rad_s;
+  if (e.velocity_max_m_s > 0 && c.margin_m > 0 && !(c.margin_m >= stopping_m))
+    v.fail("envelope.margin_m", format_real(c.margin_m) + " m is less than the stopping distance at velocity_max_m_s = " +
+                                    format_real(e.velocity_max_m_s) + " m/s: " + format_real(stopping_m) +
+                                    " m (two periods, the spool's closing " + format_real(spool_close_s) +
+                                    " s, the oil spring at " + format_real(softest_rad_s / (2 * kPi)) + " Hz)");
   // Inside what the sensors can report: a limit beyond a sensor's range would never show its breach.
   const PdoSignal& position = rig.can.position_sensor.position;
   if (width > 0 && !(e.position_min_m >= position.plausible_min && e.position_max_m <= position.plausible_max))
@@ -293,8 +308,10 @@ inline ExcitationLoadResult load_excitation_text(const std::string& text, const 
   r.section("hold", hold);
   detail::read_steps(*root, path, c.plan, out.issues);
   r.finish({"schema_version", "steps"});
+  const std::size_t read_issues = out.issues.size();
   Validator v(path, out.issues);
   detail::validate_excitation(v, c, rig);
+  detail::add_lines(*root, path, {}, out.issues, read_issues);
   if (out.issues.empty()) out.config = std::move(c);
   return out;
 }

@@ -206,6 +206,7 @@ inline RigLoadResult load_rig_file(const std::string& path, const ConfigOverride
   r("controller", c.controller);
   c.can.visit(r);
   r.finish({"schema_version"});
+  const std::size_t read_issues = out.issues.size();
   Validator v(path, out.issues);
   if (const toml::node* n = root->get("can_interface"); n && n->is_string())  // else reported as read
     detail::validate_interface_name(v, "can_interface", c.can_interface);
@@ -240,6 +241,7 @@ inline RigLoadResult load_rig_file(const std::string& path, const ConfigOverride
     }
   }
   detail::validate_can_map(v, c.can, scenario_period_s);
+  detail::add_lines(*root, path, {}, out.issues, read_issues);
   if (out.issues.empty()) out.config = std::move(c);
   return out;
 }

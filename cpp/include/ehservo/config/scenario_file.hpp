@@ -25,6 +25,7 @@
 #include "ehservo/control/ppnarc.hpp"
 #include "ehservo/control/reference_trajectory.hpp"
 #include "ehservo/plant/cylinder_params.hpp"
+#include "ehservo/sim/rk4_stability.hpp"
 #include "ehservo/sim/scenario.hpp"
 #include "ehservo/sim/simulator.hpp"
 
@@ -95,6 +96,23 @@ inline void validate_arc(Validator& v, const std::string& k, const AdaptiveRobus
   v.positive(k + ".network.weight_limit_w2", g.network.weight_limit_w2);
 }
 
+// The plant step must keep RK4 stable for the plant's fastest modes with the piston in [x_lo, x_hi]
+// (sim/rk4_stability.hpp): outside, the integrator diverges and the run blames the controller.
+inline void validate_plant_step(Validator& v, const CaseConfig& c, Scalar x_lo, Scalar x_hi) {
+  const int substeps = c.simulation.plant_substeps;
+  const Scalar h = c.simulation.controller_period_s / substeps;
+  const PlantModes modes = fastest_modes(c.plant, x_lo, x_hi);
+  const PlantMode* mode = unstable_mode(modes, h);
+  if (mode == nullptr) return;
+  const int needed = stable_substeps(modes, c.simulation.controller_period_s, 100000);
+  v.fail("simulation.plant_substeps",
+         std::to_string(substeps) + " gives a plant step of " + format_real(h) + " s, outside RK4's stability region for " +
+             mode->name + " (" + format_real(mode->natural_frequency_rad_s) + " rad/s, damping " +
+             format_real(mode->damping_ratio) + ": |R(hλ)| = " + format_real(rk4_amplification(h * mode->eigenvalue)) +
+             " > 1): the integrator would diverge, not the controller; plant_substeps = " + std::to_string(needed) +
+             " or more would do");
+}
+
 inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   Validator v(c.source, issues);
   v.positive("simulation.duration_s", c.simulation.duration_s);
@@ -118,7 +136,9 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
   v.at_least("metrics.window_s", c.metrics.window_s, "simulation.controller_period_s",
              c.simulation.controller_period_s);
   v.at_least("simulation.duration_s", c.simulation.duration_s, "metrics.window_s", c.metrics.window_s);
+  const std::size_t issues_before_plant = issues.size();
   validate_plant(v, c.plant);
+  const bool plant_valid = issues.size() == issues_before_plant;
 
   const CylinderParams& p = c.plant;
   const InitialState& s0 = c.initial_state;
@@ -137,11 +157,15 @@ inline void validate(const CaseConfig& c, std::vector<ConfigIssue>& issues) {
       v.fail("initial_state.position_m", format_real(s0.position_m) + " must lie strictly inside the stroke (" +
                                              format_real(lo) + ", " + format_real(hi) + ") where V1, V2 > 0");
     const Scalar reach = std::abs(c.trajectory.amplitude_m) + std::abs(c.trajectory.offset_m);
+    const Scalar x_lo = std::min(s0.position_m, c.trajectory.offset_m - std::abs(c.trajectory.amplitude_m));
+    const Scalar x_hi = std::max(s0.position_m, c.trajectory.offset_m + std::abs(c.trajectory.amplitude_m));
     if (!(c.trajectory.offset_m - std::abs(c.trajectory.amplitude_m) > lo &&
           c.trajectory.offset_m + std::abs(c.trajectory.amplitude_m) < hi))
       v.fail("trajectory.amplitude_m", "offset ± amplitude reaches " + format_real(reach) +
                                            " m, outside the stroke (" + format_real(lo) + ", " + format_real(hi) +
                                            ") where V1, V2 > 0");
+    else if (plant_valid && c.simulation.plant_substeps >= 1 && c.simulation.controller_period_s > 0)
+      validate_plant_step(v, c, x_lo, x_hi);
   }
 
   v.positive("trajectory.frequency_rad_s", c.trajectory.frequency_rad_s);
@@ -206,14 +230,61 @@ inline toml::table merged(const toml::table& base, const toml::table& over) {
   return out;
 }
 
-inline void read_controllers(const toml::table& root, const std::string& file, CaseConfig& c,
-                             std::vector<ConfigIssue>& issues) {
+// The controllers read as copies of another: (controller, its base).
+using ControllerCopies = std::vector<std::pair<std::string, std::string>>;
+
+// A problem a copy inherited from its base (the same key under it, the same
+// message, line included) is the base's: reported once, there. Issues from
+// index `first` on are looked at.
+inline void drop_inherited(std::vector<ConfigIssue>& issues, const ControllerCopies& copies, std::size_t first = 0) {
+  std::vector<bool> inherited(issues.size(), false);
+  for (const auto& [copy, base] : copies) {
+    const std::string from = "controllers." + copy + ".", to = "controllers." + base + ".";
+    for (std::size_t i = first; i < issues.size(); ++i) {
+      if (issues[i].key.compare(0, from.size(), from) != 0) continue;
+      const std::string at_base = to + issues[i].key.substr(from.size());
+      inherited[i] = std::any_of(issues.begin() + static_cast<std::ptrdiff_t>(first), issues.end(),
+                                 [&](const ConfigIssue& j) {
+                                   return j.key == at_base && j.message == issues[i].message && j.file == issues[i].file;
+                                 });
+    }
+  }
+  std::size_t kept = 0;
+  for (std::size_t i = 0; i < issues.size(); ++i)
+    if (!inherited[i]) {
+      if (kept != i) issues[kept] = std::move(issues[i]);
+      ++kept;
+    }
+  issues.resize(kept);
+}
+
+// A bound's problem (validate(): found on the structs, after reading) with
+// the line of its key in `file`, where the file has it: the copy's own, or
+// for a key a copy did not set, its base's (an override's value has no line).
+inline void add_lines(const toml::table& root, const std::string& file, const ControllerCopies& copies,
+                      std::vector<ConfigIssue>& issues, std::size_t first) {
+  for (std::size_t i = first; i < issues.size(); ++i) {
+    if (issues[i].file != file) continue;
+    std::string key = issues[i].key;
+    toml::node_view<const toml::node> n = root.at_path(key);
+    for (const auto& [copy, base] : copies) {
+      const std::string from = "controllers." + copy + ".";
+      if (!n && key.compare(0, from.size(), from) == 0)
+        n = root.at_path("controllers." + base + "." + key.substr(from.size()));
+    }
+    if (n && n.node()->source().begin.line) issues[i].message += where(*n.node());
+  }
+}
+
+inline ControllerCopies read_controllers(const toml::table& root, const std::string& file, CaseConfig& c,
+                                         std::vector<ConfigIssue>& issues) {
   const toml::node* node = root.get("controllers");
   if (!node || !node->is_table()) {
     issues.push_back({file, "controllers", "missing table [controllers]"});
-    return;
+    return {};
   }
   const toml::table& all = *node->as_table();
+  ControllerCopies copies;
   for (const auto& [k, entry] : all) {
     const std::string key(k.str());
     const std::string path = "controllers." + key;
@@ -221,19 +292,25 @@ inline void read_controllers(const toml::table& root, const std::string& file, C
       issues.push_back({file, path, "expected a table" + where(entry)});
       continue;
     }
-    toml::table t = *entry.as_table();
-    if (const toml::node* b = t.get("base")) {
+    // Read in place (a copied toml++ node loses its line); a copy of its base merged with it otherwise.
+    const toml::table* t = entry.as_table();
+    toml::table with_base;
+    std::vector<const toml::table*> origins;
+    if (const toml::node* b = t->get("base")) {
       const toml::node* base = b->is_string() ? all.get(b->as_string()->get()) : nullptr;
       if (!base || !base->is_table() || base->as_table()->contains("base")) {
         issues.push_back({file, path + ".base",
                           "must name another controller of this file that has no base itself" + where(*b)});
         continue;
       }
-      t = merged(*base->as_table(), t);
+      copies.emplace_back(key, b->as_string()->get());
+      with_base = merged(*base->as_table(), *t);
+      origins = {t, base->as_table()};
+      t = &with_base;
     }
     ControllerSpec spec;
     spec.key = key;
-    TomlReader r(t, path, file, issues);
+    TomlReader r(*t, path, file, issues, std::move(origins));
     r("type", spec.kind);
     r("label", spec.label);
     switch (spec.kind) {
@@ -245,6 +322,8 @@ inline void read_controllers(const toml::table& root, const std::string& file, C
     r.finish({"base"});
     c.controllers.push_back(std::move(spec));
   }
+  drop_inherited(issues, copies);
+  return copies;
 }
 
 }  // namespace detail
@@ -264,11 +343,14 @@ inline LoadResult load_case_text(const std::string& text, const std::string& fil
   TomlReader r(*root, "", file, out.issues);
   check_schema_version(*root, r, kScenarioSchemaVersion);
   c.visit(r);
-  detail::read_controllers(*root, file, c, out.issues);
+  const detail::ControllerCopies copies = detail::read_controllers(*root, file, c, out.issues);
   r.finish({"schema_version", "controllers"});
   // Fields that failed to read keep their (valid) defaults, so the bounds of
   // everything else can still be checked and reported in the same pass.
+  const std::size_t read_issues = out.issues.size();
   detail::validate(c, out.issues);
+  detail::add_lines(*root, file, copies, out.issues, read_issues);
+  detail::drop_inherited(out.issues, copies, read_issues);
   if (out.issues.empty()) out.config = std::move(c);
   return out;
 }

@@ -20,6 +20,7 @@
 #include <cstdint>
 #include <fstream>
 #include <optional>
+#include <algorithm>
 #include <set>
 #include <sstream>
 #include <string>
@@ -63,6 +64,35 @@ inline std::string format_real(double x) {
   return os.str();
 }
 
+// The edit distance (insertions, deletions, substitutions) between two keys.
+inline std::size_t edit_distance(const std::string& a, const std::string& b) {
+  std::vector<std::size_t> row(b.size() + 1);
+  for (std::size_t j = 0; j <= b.size(); ++j) row[j] = j;
+  for (std::size_t i = 1; i <= a.size(); ++i) {
+    std::size_t diagonal = row[0];
+    row[0] = i;
+    for (std::size_t j = 1; j <= b.size(); ++j) {
+      const std::size_t up = row[j];
+      row[j] = std::min({row[j] + 1, row[j - 1] + 1, diagonal + (a[i - 1] == b[j - 1] ? 0 : 1)});
+      diagonal = up;
+    }
+  }
+  return row[b.size()];
+}
+
+// "; did you mean 'k1'?" for the known key nearest to an unknown one, if one is near (a third of its
+// letters, at least one), else "".
+template <class Keys>
+std::string did_you_mean(const std::string& key, const Keys& known) {
+  std::string best;
+  std::size_t best_distance = std::max<std::size_t>(1, key.size() / 3) + 1;
+  for (const auto& k : known) {
+    const std::size_t d = edit_distance(key, k);
+    if (d < best_distance) best_distance = d, best = k;
+  }
+  return best.empty() ? "" : "; did you mean '" + best + "'?";
+}
+
 inline std::string where(const toml::node& n) {
   const auto& b = n.source().begin;
   return b.line ? " (line " + std::to_string(b.line) + ")" : "";
@@ -74,17 +104,19 @@ inline std::string where(const toml::node& n) {
 
 class TomlReader {
  public:
+  // `origins`: where the table's nodes came from when it is a copy (a controller merged with its base): a
+  // copied toml++ node has no source region, so a key's line is looked up there, own table first.
   TomlReader(const toml::table& table, std::string prefix, const std::string& file,
-             std::vector<ConfigIssue>& issues)
-      : table_(table), prefix_(std::move(prefix)), file_(file), issues_(issues) {}
+             std::vector<ConfigIssue>& issues, std::vector<const toml::table*> origins = {})
+      : table_(table), prefix_(std::move(prefix)), file_(file), issues_(issues), origins_(std::move(origins)) {}
 
   // Reports every key of the table that no field consumed.
   void finish(std::initializer_list<const char*> also_known = {}) {
+    std::set<std::string> known_keys = seen_;
+    for (const char* a : also_known) known_keys.insert(a);
     for (const auto& [k, node] : table_) {
       const std::string key(k.str());
-      bool known = seen_.count(key) > 0;
-      for (const char* a : also_known) known = known || key == a;
-      if (!known) error(key, "unknown key" + detail::where(node));
+      if (!known_keys.count(key)) error(key, "unknown key" + at(key, node) + detail::did_you_mean(key, known_keys));
     }
   }
 
@@ -112,10 +144,13 @@ class TomlReader {
     seen_.insert(key);
     const toml::node* node = table_.get(key);
     if (!node || !node->is_table()) {
-      error(key, node ? "expected a table" + detail::where(*node) : "missing table [" + path(key) + "]");
+      error(key, node ? "expected a table" + at(key, *node) : "missing table [" + path(key) + "]");
       return;
     }
-    TomlReader sub(*node->as_table(), path(key), file_, issues_);
+    std::vector<const toml::table*> origins;
+    for (const toml::table* o : origins_)
+      if (const toml::node* n = o->get(key); n && n->is_table()) origins.push_back(n->as_table());
+    TomlReader sub(*node->as_table(), path(key), file_, issues_, std::move(origins));
     value.visit(sub);
     sub.finish();
   }
@@ -125,57 +160,64 @@ class TomlReader {
 
  private:
   void read(const char* key, const toml::node& n, Scalar& out) {
-    if (!n.is_number()) return error(key, "expected a number, got " + type_name(n) + detail::where(n));
+    if (!n.is_number()) return error(key, "expected a number, got " + type_name(n) + at(key, n));
     const double x = n.is_integer() ? static_cast<double>(n.as_integer()->get()) : n.as_floating_point()->get();
-    if (!std::isfinite(x)) return error(key, "must be finite, got " + detail::format_real(x) + detail::where(n));
+    if (!std::isfinite(x)) return error(key, "must be finite, got " + detail::format_real(x) + at(key, n));
     out = x;
   }
   void read(const char* key, const toml::node& n, int& out) {
-    if (!n.is_integer()) return error(key, "expected an integer, got " + type_name(n) + detail::where(n));
+    if (!n.is_integer()) return error(key, "expected an integer, got " + type_name(n) + at(key, n));
     const std::int64_t v = n.as_integer()->get();
-    if (v < -2147483647 || v > 2147483647) return error(key, std::to_string(v) + " does not fit an int" + detail::where(n));
+    if (v < -2147483647 || v > 2147483647) return error(key, std::to_string(v) + " does not fit an int" + at(key, n));
     out = static_cast<int>(v);
   }
   void read(const char* key, const toml::node& n, std::uint64_t& out) {
     if (!n.is_integer() || n.as_integer()->get() < 0)
-      return error(key, "expected a non-negative integer" + detail::where(n));
+      return error(key, "expected a non-negative integer" + at(key, n));
     out = static_cast<std::uint64_t>(n.as_integer()->get());
   }
   void read(const char* key, const toml::node& n, bool& out) {
-    if (!n.is_boolean()) return error(key, "expected true or false, got " + type_name(n) + detail::where(n));
+    if (!n.is_boolean()) return error(key, "expected true or false, got " + type_name(n) + at(key, n));
     out = n.as_boolean()->get();
   }
   void read(const char* key, const toml::node& n, std::string& out) {
-    if (!n.is_string()) return error(key, "expected a string, got " + type_name(n) + detail::where(n));
+    if (!n.is_string()) return error(key, "expected a string, got " + type_name(n) + at(key, n));
     out = n.as_string()->get();
   }
   template <class E, std::enable_if_t<std::is_enum_v<E>, int> = 0>
   void read(const char* key, const toml::node& n, E& out) {
     std::string s;
-    if (!n.is_string()) return error(key, "expected one of " + detail::enum_choices<E>() + detail::where(n));
+    if (!n.is_string()) return error(key, "expected one of " + detail::enum_choices<E>() + at(key, n));
     s = n.as_string()->get();
     for (const auto& [name, value] : detail::EnumNames<E>::values)
       if (s == name) {
         out = value;
         return;
       }
-    error(key, "\"" + s + "\" is not one of " + detail::enum_choices<E>() + detail::where(n));
+    error(key, "\"" + s + "\" is not one of " + detail::enum_choices<E>() + at(key, n));
   }
   template <class Vec, std::enable_if_t<detail::IsEigenVector<Vec>::value, int> = 0>
   void read(const char* key, const toml::node& n, Vec& out) {
     const toml::array* a = n.as_array();
     if (!a || a->size() != static_cast<std::size_t>(Vec::RowsAtCompileTime))
       return error(key, "expected an array of " + std::to_string(Vec::RowsAtCompileTime) + " numbers" +
-                            detail::where(n));
+                            at(key, n));
     for (int i = 0; i < Vec::RowsAtCompileTime; ++i) {
       const toml::node& e = *a->get(static_cast<std::size_t>(i));
-      if (!e.is_number()) return error(key, "element " + std::to_string(i) + " is not a number" + detail::where(n));
+      if (!e.is_number()) return error(key, "element " + std::to_string(i) + " is not a number" + at(key, n));
       const double x = e.is_integer() ? static_cast<double>(e.as_integer()->get()) : e.as_floating_point()->get();
       if (!std::isfinite(x))
         return error(key, "element " + std::to_string(i) + " must be finite, got " + detail::format_real(x) +
-                              detail::where(n));
+                              at(key, n));
       out[i] = x;
     }
+  }
+  // " (line N)" of the key's node, from the node or, for a copy, from where it came from.
+  std::string at(const std::string& key, const toml::node& n) const {
+    if (n.source().begin.line) return detail::where(n);
+    for (const toml::table* o : origins_)
+      if (const toml::node* from = o->get(key); from && from->source().begin.line) return detail::where(*from);
+    return "";
   }
   static std::string type_name(const toml::node& n) {
     switch (n.type()) {
@@ -193,6 +235,7 @@ class TomlReader {
   std::string prefix_;
   const std::string& file_;
   std::vector<ConfigIssue>& issues_;
+  std::vector<const toml::table*> origins_;
   std::set<std::string> seen_;
 };
 

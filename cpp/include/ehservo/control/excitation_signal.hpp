@@ -88,8 +88,6 @@ class ExcitationSignal {
   }
 
  private:
-  static constexpr Scalar kPi = 3.141592653589793;
-
   // The unscaled signal in [−1, 1].
   Scalar raw(Scalar t) noexcept {
     switch (p_.kind) {

@@ -25,7 +25,7 @@ enum class TrajectoryKind : std::uint8_t {
 struct TrajectoryParams {
   TrajectoryKind kind = TrajectoryKind::kRampedSine;
   Scalar amplitude_m = 0.02;
-  Scalar frequency_rad_s = 3.141592653589793;
+  Scalar frequency_rad_s = kPi;
   Scalar ramp_time_constant_s = 1.0;
   Scalar offset_m = 0.0;
 

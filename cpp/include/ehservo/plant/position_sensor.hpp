@@ -44,7 +44,7 @@ class Xoshiro256 {
       has_spare_ = false;
       return spare_;
     }
-    const Scalar r = std::sqrt(-2.0 * std::log(uniform())), a = 2.0 * 3.141592653589793 * uniform();
+    const Scalar r = std::sqrt(-2.0 * std::log(uniform())), a = 2 * kPi * uniform();
     spare_ = r * std::sin(a);
     has_spare_ = true;
     return r * std::cos(a);

@@ -8,9 +8,11 @@
 //     finite samples only;
 //   funnel share: over the whole run, the share of the samples with ρ
 //     defined (not NaN) at which |e| >= ρ;
-//   whole-run max |u| and saturated share: over the whole run, the largest
-//     finite |u| and the share of the samples whose u is at or beyond the
-//     valve's rated input (saturation_v, whether or not the plant clips it);
+//   whole-run max |e|, max |u| and saturated share: over the whole run, the
+//     largest finite |e| and |u| and the share of the samples whose u is at or
+//     beyond the valve's rated input (saturation_v, whether or not the plant
+//     clips it); the window's interval [start, end) in seconds travels with
+//     them, so no one reads the window's max |e| as the run's;
 //   settle time: the time of the first sample after which |e| < ρ∞ holds to
 //     the end (NaN if the last sample is not, if the run diverged, or if the
 //     scenario has no ρ∞).
@@ -61,7 +63,10 @@ struct RunMetrics {
   Scalar rms_u = kNoValue;
   Scalar funnel_violation_share = kNoValue;
   Scalar settle_time_s = kNoValue;
+  Scalar run_max_abs_e = kNoValue;  // over the whole run, not the window
   Scalar run_max_abs_u = kNoValue;  // over the whole run, not the window
+  Scalar window_start_s = kNoValue;  // the window the statistics above cover: [start, end) s
+  Scalar window_end_s = kNoValue;
   Scalar saturated_share = kNoValue;
   std::int64_t samples = 0;  // samples the run produced
 };
@@ -153,6 +158,7 @@ class StreamingMetrics {
     rho_defined_ = 0;
     rho_violated_ = 0;
     saturated_ = 0;
+    run_max_abs_e_ = -1;
     run_max_abs_u_ = -1;
   }
 
@@ -163,6 +169,7 @@ class StreamingMetrics {
     const Eigen::Index k = added_++;
     const Scalar abs_e = std::abs(e);
     const Scalar abs_u = std::abs(u);
+    if (abs_e > run_max_abs_e_ && std::isfinite(abs_e)) run_max_abs_e_ = abs_e;
     if (abs_u > run_max_abs_u_ && std::isfinite(abs_u)) run_max_abs_u_ = abs_u;
     saturated_ += saturated;
     if (!(abs_e < w_.settle_bound_m)) last_outside_ = k;  // NaN counts as outside
@@ -180,7 +187,12 @@ class StreamingMetrics {
     RunMetrics m;
     m.samples = added_;
     if (added_ == 0) return m;
-    if (complete()) window_.write(m);
+    if (complete()) {
+      window_.write(m);
+      m.window_start_s = static_cast<Scalar>(window_start_ > 0 ? window_start_ : 0) * w_.period_s;
+      m.window_end_s = static_cast<Scalar>(w_.samples) * w_.period_s;
+    }
+    if (run_max_abs_e_ >= 0) m.run_max_abs_e = run_max_abs_e_;
     if (run_max_abs_u_ >= 0) m.run_max_abs_u = run_max_abs_u_;
     m.saturated_share = static_cast<Scalar>(saturated_) / static_cast<Scalar>(added_);
     if (rho_defined_ > 0) m.funnel_violation_share = static_cast<Scalar>(rho_violated_) / rho_defined_;
@@ -202,6 +214,7 @@ class StreamingMetrics {
   std::int64_t rho_defined_ = 0;
   std::int64_t rho_violated_ = 0;
   std::int64_t saturated_ = 0;
+  Scalar run_max_abs_e_ = -1;  // −1: no finite e yet
   Scalar run_max_abs_u_ = -1;  // −1: no finite u yet
 };
 
