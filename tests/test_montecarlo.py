@@ -124,6 +124,17 @@ def test_the_plants_differ_and_the_table_says_how_they_ran(tables):
         assert s["median_max_abs_e"] <= s["p95_max_abs_e"] <= s["worst_max_abs_e"]
 
 
+def test_the_funnel_held_share_counts_plants_whose_funnel_held_throughout():
+    def row(controller, share, diverged=False):
+        return {"controller": controller, "label": controller, "max_abs_e": 1e-4, "diverged": diverged,
+                "clean": not diverged, "funnel_share": share}
+    rows = [row("C1", 0.0), row("C1", 0.0), row("C1", 1e-4), row("C1", 0.0, diverged=True),
+            row("PID", None), row("PID", float("nan"))]
+    c1, pid = statistics(rows, ["C1", "PID"])
+    assert c1["funnel_held_share"] == pytest.approx(0.5)  # one brief exit and one divergence count against it
+    assert pid["funnel_held_share"] is None  # no funnel to hold
+
+
 # -- the command ---------------------------------------------------------------------------------------------------
 
 def _fast_set() -> list[str]:
@@ -145,7 +156,13 @@ def test_montecarlo_command_writes_the_table_summary_and_figures(tmp_path, capsy
     assert rows == run_chunk(plant_set(seed=3), list(range(6)), KEYS)
     summary = (out / "summary.md").read_text(encoding="utf-8")
     assert "| C3 (PPARC) | 6 |" in summary and "seed 3" in summary
-    assert "12/12" in captured.err and "runs/s" in captured.err  # tqdm's bar, on stderr: done, and its rate
+    # the window max |e| covers travels with the rows and the summary, beside the whole run's
+    assert "max |e| over the metrics window [2, 4) s of each run" in summary
+    clean = [r for r in rows if not r["diverged"]]
+    assert clean and all((r["window_start_s"], r["window_end_s"]) == (2.0, 4.0) for r in clean)
+    assert all(r["run_max_abs_e"] >= r["max_abs_e"] for r in clean)
+    # stderr is no terminal here: progress as plain lines, the last one the end (ehservo.progress)
+    assert captured.err.splitlines()[-1].startswith("montecarlo: 12/12 runs (100 %), in ") and "\r" not in captured.err
 
 
 MC_BAD = [

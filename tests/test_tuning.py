@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import tomllib
 
 import pytest
@@ -18,16 +19,37 @@ FAST = ["--set", "simulation.duration_s=4.0", "--set", "metrics.window_s=2.0"]
 
 def test_the_objective_penalises_bad_runs_and_counts_them():
     good = [{"diverged": False, "saturated_share": 0.0, "max_abs_e": 1e-4 * (i + 1)} for i in range(20)]
-    assert tuning.objective_of(good, 0.01) == pytest.approx(1.9e-3)  # the 19th of 20: the 95th percentile
+    assert tuning.Objective().of(good) == pytest.approx(1.9e-3)  # the 19th of 20: the 95th percentile
     diverged = good[:19] + [{"diverged": True, "saturated_share": 0.0, "max_abs_e": 1e-5}]
     saturated = good[:19] + [{"diverged": False, "saturated_share": 0.5, "max_abs_e": 1e-5}]
     for rows in (diverged, saturated):
-        assert tuning.objective_of(rows, 0.01) == pytest.approx(1.9e-3 + tuning.PENALTY_M / 20)
+        assert tuning.Objective().of(rows) == pytest.approx(1.9e-3 + tuning.PENALTY_M / 20)
     # Within the allowance a run counts as it is, clipped (PID) or not: only the share decides.
     brief = good[:19] + [{"diverged": False, "saturated_share": 0.005, "max_abs_e": 1e-5}]
-    assert tuning.objective_of(brief, 0.01) == pytest.approx(1.8e-3)  # it replaced the largest, 2e-3
+    assert tuning.Objective().of(brief) == pytest.approx(1.8e-3)  # it replaced the largest, 2e-3
     many = [{"diverged": True, "saturated_share": 0.0, "max_abs_e": 1e-5}] * 10 + good[:10]
-    assert tuning.objective_of(many, 0.01) == pytest.approx(tuning.PENALTY_M * 1.5)
+    assert tuning.Objective().of(many) == pytest.approx(tuning.PENALTY_M * 1.5)
+
+
+def test_the_tail_objectives_see_the_worst_plants_and_the_funnel():
+    rows = [{"diverged": False, "saturated_share": 0.0, "max_abs_e": 1e-4 * (i + 1), "funnel_share": 0.0}
+            for i in range(20)]
+    rows[-1] = {**rows[-1], "max_abs_e": 5e-3}  # one bad plant among twenty
+    assert tuning.Objective().of(rows) == pytest.approx(1.9e-3)  # the 95th percentile does not see it
+    assert tuning.Objective("worst").of(rows) == pytest.approx(5e-3)
+    assert tuning.Objective("cvar", tail_share=0.1).of(rows) == pytest.approx((5e-3 + 1.9e-3) / 2)  # worst 2
+    assert tuning.Objective("cvar", tail_share=0.12).of(rows) == pytest.approx((5e-3 + 1.9e-3 + 1.8e-3) / 3)
+    outside = [dict(r) for r in rows]
+    outside[0]["funnel_share"] = 0.5  # the best plant, half its run outside the funnel
+    assert tuning.Objective("worst", funnel_weight_m=9e-3).of(outside) == pytest.approx(5e-3)
+    assert tuning.Objective("worst", funnel_weight_m=2e-2).of(outside) == pytest.approx(1e-4 + 1e-2)
+    no_funnel = [{**r, "funnel_share": None} for r in rows]  # a PID: nothing to leave
+    assert tuning.Objective("worst", funnel_weight_m=1.0).of(no_funnel) == pytest.approx(5e-3)
+    for bad, message in ((dict(statistic="median"), "'median' is not one of p95, worst, cvar"),
+                         (dict(tail_share=0.0), r"tail share must lie in \(0, 1\]"),
+                         (dict(funnel_weight_m=-1.0), "funnel weight must be a finite number >= 0 m")):
+        with pytest.raises(tuning.TuningError, match=message):
+            tuning.Objective(**bad)
 
 
 def test_the_search_space_follows_the_controller():
@@ -91,7 +113,8 @@ def test_a_study_resumes_from_its_storage(tuned, tmp_path, capsys):
     out = tmp_path / "more"
     assert tune_c3(db, out, trials=4, workers=1) == 0
     printed = capsys.readouterr().out
-    assert printed.count("  trial ") == 1  # three were stored: one more to reach four
+    # three were stored: one more to reach four (stdout is no terminal here: ehservo.progress's end line)
+    assert re.search(r"(?m)^tuning C3: 1/1 trials \(100 %\), in \d+ s", printed), printed
     with open(out / "trials.csv", encoding="utf-8") as f:
         assert len(list(csv.DictReader(f))) == 4
 
@@ -118,6 +141,10 @@ TUNE_BAD = [
     (["--controller", "C9"], "no controller 'C9'"),
     (["--vary", "colour"], "--vary colour: no such quantity"),
     (["--scheduler", "tcp://127.0.0.1:9"], "cannot reach the Dask scheduler"),
+    (["--objective", "median"], "invalid choice: 'median'"),
+    (["--objective", "cvar", "--tail-share", "0"], "--tail-share: the tail share must lie in (0, 1], got 0.0"),
+    (["--funnel-weight", "-1"], "--funnel-weight: the funnel weight must be a finite number >= 0 m"),
+    (["--controller", "PID", "--transformation", "barrier"], "controller PID (pid) has no error transformation"),
 ]
 
 

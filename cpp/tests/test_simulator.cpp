@@ -1,6 +1,7 @@
 // simulator.hpp: the fixed-step closed loop. (Determinism and the
 // no-allocation contract are in test_controllers.cpp.)
 #include "ehservo/control/open_loop_command.hpp"  // before simulator.hpp: see the header test
+#include "ehservo/sim/rk4_stability.hpp"
 #include "ehservo/sim/simulator.hpp"
 
 #include <doctest/doctest.h>
@@ -192,4 +193,35 @@ TEST_CASE("simulate(): a trace allocated too small for the run gets no rows, nev
   CHECK(trace.every == 0);
   CHECK(trace.rows_written == 0);
   CHECK(metrics.finish(false).max_abs_u == 1e-3 * 99);  // the metrics still saw every sample
+}
+
+TEST_CASE("rk4 stability: |R(hλ)| meets 1 at the region's edges, 2√2 on the imaginary axis and 2.785 on the real") {
+  const Scalar edge = 2 * std::sqrt(Scalar(2));  // |R(iy)|² = 1 − y⁶/72 + y⁸/576 = 1 at y² = 8
+  CHECK(rk4_amplification({0, edge}) == doctest::Approx(1).epsilon(1e-12));
+  CHECK(rk4_amplification({0, edge - 0.01}) < 1);
+  CHECK(rk4_amplification({0, edge + 0.01}) > 1);
+  CHECK(rk4_amplification({-2.78, 0}) < 1);
+  CHECK(rk4_amplification({-2.79, 0}) > 1);
+  CHECK(rk4_amplification({0, 0}) == 1);
+
+  // A 960 Hz spool (ζ 0.7) at a 500 µs step is outside; the fewest stable substeps of 1 ms are the first
+  // step at which every mode is inside, and one fewer is not.
+  CylinderParams p;
+  p.valve.spool_dynamics = true;
+  p.valve.spool_natural_frequency_rad_s = 6031.9;
+  p.valve.spool_damping_ratio = 0.7;
+  const PlantModes modes = fastest_modes(p, -0.02, 0.02);
+  REQUIRE(modes.count == 2);
+  const PlantMode* m = unstable_mode(modes, 5e-4);
+  REQUIRE(m != nullptr);
+  CHECK(std::string(m->name) == "the spool");
+  const int n = stable_substeps(modes, 1e-3, 1000);
+  CHECK(n > 2);
+  CHECK(unstable_mode(modes, 1e-3 / n) == nullptr);
+  CHECK(unstable_mode(modes, 1e-3 / (n - 1)) != nullptr);
+  // The refusal's threshold is the region's edge itself: an undamped 1000 rad/s mode just either side of 2√2.
+  PlantModes undamped;
+  undamped.add(second_order_mode("an undamped mode", 1000, 0));
+  CHECK(unstable_mode(undamped, (edge + 0.01) / 1000) != nullptr);
+  CHECK(unstable_mode(undamped, (edge - 0.01) / 1000) == nullptr);
 }

@@ -170,13 +170,14 @@ class PlantSet:
         return out
 
     def sample(self, i: int, base: Optional[_core.CaseConfig] = None,
-               d: Optional[dict] = None) -> tuple[dict, _core.CaseConfig]:
-        """Sample i: its drawn values and its scenario. `base`, `d`: base() and its to_dict(), if at hand."""
+               d: Optional[dict] = None, extra: Optional[dict] = None) -> tuple[dict, _core.CaseConfig]:
+        """Sample i: its drawn values and its scenario, `extra` overrides on top (an ablation). `base`, `d`:
+        base() and its to_dict(), if at hand."""
         drawn = self.draws(i, d)
         overrides = dict(self.overrides)
         if "simulation.controller_period_s" in drawn:  # the plant keeps its integration step
             overrides.update(loop_overrides(base or self.base(), drawn["simulation.controller_period_s"]))
-        return drawn, load_case_text(self.text, self.name, {**overrides, **drawn})
+        return drawn, load_case_text(self.text, self.name, {**overrides, **drawn, **(extra or {})})
 
 
 def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
@@ -210,6 +211,6 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
                     load_case_text(plants.text, plants.name, overrides)
                 except _core.ConfigError as exc:
                     issue = exc.issues[0]
-                    raise MonteCarloError(f"--margin {plants.margin:g} makes {u.name} non-physical: {iv.key} = "
-                                          f"{value:.4g}: {issue[1]}: {issue[2]}") from None
+                    raise MonteCarloError(f"--margin {plants.margin:g}: {u.name} at an end of its interval, {iv.key} = "
+                                          f"{value:.4g}, is refused: {issue[1]}: {issue[2]}") from None
     return base

@@ -15,9 +15,18 @@ def _max_error(rows: Sequence[dict]) -> np.ndarray:
     return np.array([np.inf if r["diverged"] or r["max_abs_e"] is None else r["max_abs_e"] for r in rows])
 
 
+def funnel_held_share(rows: Sequence[dict]) -> float | None:
+    """The share of runs whose funnel held (|e| < ρ at every sample: funnel share 0, not diverged) among runs
+    of a controller with a funnel; None for a controller without one."""
+    with_funnel = [r for r in rows if r.get("funnel_share") is not None and math.isfinite(r["funnel_share"])]
+    if not with_funnel:
+        return None
+    return float(np.mean([r["funnel_share"] == 0 and not r["diverged"] for r in with_funnel]))
+
+
 def statistics(rows: Iterable[dict], controllers: Sequence[str]) -> list[dict]:
     """Per controller: median, 95th percentile and worst max |e| over its runs (a diverged run counts as
-    infinite), and the share of clean runs."""
+    infinite), the share of clean runs and the share whose funnel held."""
     out = []
     rows = list(rows)
     for key in controllers:
@@ -28,6 +37,7 @@ def statistics(rows: Iterable[dict], controllers: Sequence[str]) -> list[dict]:
                     "p95_max_abs_e": float(np.quantile(e, 0.95, method="inverted_cdf")) if mine else None,
                     "worst_max_abs_e": float(np.max(e)) if mine else None,
                     "clean_share": float(np.mean([r["clean"] for r in mine])) if mine else None,
+                    "funnel_held_share": funnel_held_share(mine),
                     "diverged": int(sum(r["diverged"] for r in mine))})
     return out
 
@@ -62,21 +72,37 @@ def _cell(x) -> str:
 def statistics_table(stats: Sequence[dict]) -> list[str]:
     """Markdown rows: median, p95 and worst max |e| and the clean share of each controller."""
     lines = ["| controller | runs | median max \\|e\\| (m) | p95 max \\|e\\| (m) | worst max \\|e\\| (m) | clean | "
-             "diverged |", "|---|---:|---:|---:|---:|---:|---:|"]
+             "funnel held | diverged |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for s in stats:
+        held = "—" if s.get("funnel_held_share") is None else f"{s['funnel_held_share']:.1%}"
         lines.append(f"| {s['controller']} ({s['label']}) | {s['runs']} | {_cell(s['median_max_abs_e'])} | "
                      f"{_cell(s['p95_max_abs_e'])} | {_cell(s['worst_max_abs_e'])} | {s['clean_share']:.1%} | "
-                     f"{s['diverged']} |")
+                     f"{held} | {s['diverged']} |")
     return lines
 
 
-def summary_markdown(title: str, setup: Sequence[str], stats: Sequence[dict], figures: Sequence[str]) -> str:
+def summary_markdown(title: str, setup: Sequence[str], stats: Sequence[dict], figures: Sequence[str],
+                     extra: Sequence[str] = ()) -> str:
+    """The summary: the setup, the statistics table, the figures, then `extra` lines (the tail's tables)."""
     lines = [f"# {title}", "", *[f"- {line}" for line in setup], "",
              "max |e| over the metrics window of each run; a diverged run counts as infinite in the percentiles. "
-             "Clean: not diverged and |u| within the valve's ±saturation_v over the whole run.", "",
+             "Clean: not diverged and |u| within the valve's ±saturation_v over the whole run. Funnel held: |e| < ρ at "
+             "every sample of the run (controllers with a funnel).", "",
              *statistics_table(stats), ""]
     lines += [f"![{name}]({name})" for name in figures]
+    lines += ["", *extra] if extra else []
     return "\n".join(lines) + "\n"
+
+
+def window_of(rows: Sequence[dict]) -> str:
+    """What max |e| covers, from the rows: one window, or the span of theirs (a diverged run's ends early)."""
+    spans = {(r["window_start_s"], r["window_end_s"]) for r in rows
+             if r.get("window_start_s") is not None and not r["diverged"]}
+    diverged = " (a diverged run's up to where it stopped)" if any(r["diverged"] for r in rows) else ""
+    if len(spans) == 1:
+        (a, b), = spans
+        return f"max |e| over the metrics window [{a:g}, {b:g}) s of each run{diverged}; run max |e| over the whole run"
+    return f"max |e| over each run's metrics window{diverged}; run max |e| over the whole run"
 
 
 def drawn_keys(rows: Sequence[dict]) -> list[str]:

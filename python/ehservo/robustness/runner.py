@@ -10,17 +10,20 @@ from typing import Optional, Sequence, TextIO
 
 from ehservo import _core
 from ehservo.margin import unclean_reason
+from ehservo.progress import Progress
 from ehservo.robustness.plants import PlantSet
 
 CHUNK_SAMPLES = 16
 
-RESULT_COLUMNS = ("max_abs_e", "rms_e", "max_abs_u", "saturated_share", "funnel_share", "diverged", "clean")
+RESULT_COLUMNS = ("max_abs_e", "rms_e", "window_start_s", "window_end_s", "run_max_abs_e", "run_max_abs_u",
+                  "saturated_share", "funnel_share", "diverged", "clean")
 
 
 def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[str], threads: int = 1) -> list[dict]:
     """One Dask task: the samples' plants, every controller on each, in C++. One row per (sample, controller):
     the sample, the controller, the drawn values, then RESULT_COLUMNS: max |e| and RMS e over the metrics
-    window, max |u| and the saturated share over the whole run, the funnel share, diverged, clean."""
+    window and the window itself; max |e|, max |u| and the saturated share over the whole run, the funnel
+    share, diverged, clean."""
     base = plants.base()
     d = base.to_dict()
     limit = float(d["plant"]["valve"]["saturation_v"])
@@ -31,8 +34,7 @@ def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[st
         for key in controllers:
             m = per_controller[key]
             rows.append({"sample": int(i), "controller": key, "label": base.label(key), **values,
-                         "max_abs_e": m["max_abs_e"], "rms_e": m["rms_e"], "max_abs_u": m["run_max_abs_u"],
-                         "saturated_share": m["saturated_share"], "funnel_share": m["funnel_violation_share"],
+                         **{k: m[k] for k in RESULT_COLUMNS[:7]}, "funnel_share": m["funnel_violation_share"],
                          "diverged": m["diverged"], "clean": not unclean_reason(m, limit)})
     return rows
 
@@ -41,40 +43,22 @@ def chunks(n: int, size: int = CHUNK_SAMPLES) -> list[list[int]]:
     return [list(range(start, min(n, start + size))) for start in range(0, n, size)]
 
 
-class Progress:
-    """A progress bar with runs per second and the time left (tqdm), on `out`."""
-
-    def __init__(self, total: int, out: Optional[TextIO], what: str = "runs"):
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=total, unit=" " + what, file=out, disable=out is None, dynamic_ncols=True,
-                        mininterval=0.5, smoothing=0.1)
-
-    def advance(self, n: int) -> None:
-        self.bar.update(n)
-
-    def close(self) -> None:
-        self.bar.close()
-
-
 def run_plants(client, plants: PlantSet, n: int, controllers: Sequence[str], *, threads: int = 1,
-               progress: Optional[TextIO] = None) -> list[dict]:
+               progress: Optional[TextIO] = None, label: str = "") -> list[dict]:
     """Every controller on samples 0 … n−1, chunk by chunk as Dask tasks; rows sorted by (sample, controller
-    order), so the table does not depend on the workers or on which chunk finished first."""
+    order), so the table does not depend on the workers or on which chunk finished first. Progress (named
+    `label`) on `progress`: ehservo.progress."""
     from distributed import as_completed
 
     parts = chunks(n)
     futures = client.map(run_chunk, [plants] * len(parts), parts, [list(controllers)] * len(parts),
                          [threads] * len(parts), pure=False)
-    bar = Progress(n * len(controllers), progress)
     rows: list[dict] = []
-    try:
+    with Progress(n * len(controllers), progress, "runs", label) as bar:
         for future in as_completed(futures):
             chunk_rows = future.result()
             rows.extend(chunk_rows)
             bar.advance(len(chunk_rows))
-    finally:
-        bar.close()
     order = {key: j for j, key in enumerate(controllers)}
     rows.sort(key=lambda r: (r["sample"], order[r["controller"]]))
     return rows

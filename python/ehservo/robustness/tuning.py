@@ -6,12 +6,22 @@ with the same seed, for every controller, so a PID tuned this way meets PPNARC o
 period and delay asked for. A trial's plants run as Dask tasks (``runner.run_plants``); trials follow one
 another, so with one seed the study is the same on any number of workers.
 
-Objective: the 95th percentile over the plants of J = max |e| of a run that does not diverge and holds |u|
-at or beyond the valve's rated input (saturation_v, clipped by the controller or not) for at most
+Objective (``Objective``): a statistic over the plants of J = max |e| of a run that does not diverge and
+holds |u| at or beyond the valve's rated input (saturation_v, clipped by the controller or not) for at most
 ``max_saturated_share`` of its samples, and J = PENALTY_M for any other run, plus PENALTY_M times the share
 of such runs (so a trial with many bad runs still ranks by how many). PENALTY_M = 0.1 m is five times the
 trajectory's amplitude: no tracking error comes near it. The same rule for every controller, whether it
-clips its output (PID) or not (PPNARC): the saturated share counts the samples either way.
+clips its output (PID) or not (PPNARC): the saturated share counts the samples either way. The statistic:
+
+    p95     the 95th percentile (the default: the bulk and its near tail)
+    worst   the largest J: the worst plant alone
+    cvar    the conditional value at risk, the mean J of the worst ``tail_share`` of the plants (0.1: the
+            worst tenth), which sees the tail without resting on one plant
+
+With ``funnel_weight_m`` > 0 a run's J also grows by funnel_weight_m times the share of its samples spent
+outside its funnel (|e| >= ρ; controllers without one: nothing), so leaving the funnel costs even where max
+|e| stays small. For PPNARC the error transformation (linear z1 = e/ρ, or the barrier) may be searched as
+well (``transformations``).
 
 Search ranges (log-uniform unless said):
 
@@ -32,11 +42,12 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence, TextIO
+from typing import Optional, Sequence, TextIO
 
 import numpy as np
 
 from ehservo.robustness.plants import PlantSet
+from ehservo.progress import Progress
 from ehservo.robustness.runner import run_plants
 
 PENALTY_M = 0.1
@@ -81,11 +92,55 @@ def search_space(spec: dict, period_s: float) -> list[Gain]:
     return gains
 
 
-def objective_of(rows: Sequence[dict], max_saturated_share: float) -> float:
-    """The objective of one trial's runs (the module docstring)."""
-    bad = [r["diverged"] or r["saturated_share"] > max_saturated_share or r["max_abs_e"] is None for r in rows]
-    j = np.array([PENALTY_M if b else r["max_abs_e"] for r, b in zip(rows, bad)])
-    return float(np.quantile(j, 0.95, method="inverted_cdf")) + PENALTY_M * float(np.mean(bad))
+STATISTICS = ("p95", "worst", "cvar")
+TRANSFORMATIONS = ("linear", "barrier")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What a trial's runs are judged by (the module docstring)."""
+
+    statistic: str = "p95"
+    tail_share: float = 0.1
+    funnel_weight_m: float = 0.0
+    max_saturated_share: float = DEFAULT_MAX_SATURATED_SHARE
+
+    def __post_init__(self):
+        if self.statistic not in STATISTICS:
+            raise TuningError(f"objective {self.statistic!r} is not one of {', '.join(STATISTICS)}")
+        if not 0 < self.tail_share <= 1:
+            raise TuningError(f"the tail share must lie in (0, 1], got {self.tail_share}")
+        if not (self.funnel_weight_m >= 0 and math.isfinite(self.funnel_weight_m)):
+            raise TuningError(f"the funnel weight must be a finite number >= 0 m, got {self.funnel_weight_m}")
+        if not 0 <= self.max_saturated_share <= 1:
+            raise TuningError(f"the saturated share must lie in [0, 1], got {self.max_saturated_share}")
+
+    def describe(self) -> str:
+        what = {"p95": "95th percentile", "worst": "worst plant",
+                "cvar": f"CVaR of the worst {self.tail_share:.0%}"}[self.statistic]
+        funnel = (f" + {self.funnel_weight_m:g} m × share outside the funnel" if self.funnel_weight_m > 0 else "")
+        return f"{what} of max |e|{funnel}"
+
+    def of(self, rows: Sequence[dict]) -> float:
+        """The objective of one trial's runs."""
+        bad = [r["diverged"] or r["saturated_share"] > self.max_saturated_share or r["max_abs_e"] is None
+               for r in rows]
+        outside = [r.get("funnel_share") for r in rows]
+        j = np.array([PENALTY_M if b else r["max_abs_e"] + self.funnel_weight_m * _share(f)
+                      for r, b, f in zip(rows, bad, outside)])
+        if self.statistic == "p95":
+            value = float(np.quantile(j, 0.95, method="inverted_cdf"))
+        elif self.statistic == "worst":
+            value = float(np.max(j))
+        else:  # the mean of the worst ceil(tail_share · n) runs
+            worst = np.sort(j)[::-1][:max(1, math.ceil(self.tail_share * len(j) - 1e-9))]
+            value = float(np.mean(worst))
+        return value + PENALTY_M * float(np.mean(bad))
+
+
+def _share(x) -> float:
+    """A run's share of samples outside its funnel; 0 for a controller without one (None or NaN)."""
+    return 0.0 if x is None or not math.isfinite(x) else float(x)
 
 
 @dataclass
@@ -99,26 +154,40 @@ class TuningResult:
 
 
 def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, seed: int, *,
-         max_saturated_share: float = DEFAULT_MAX_SATURATED_SHARE, storage: Optional[str] = None,
-         study_name: Optional[str] = None, progress: Optional[Callable[[int, float, float], None]] = None,
-         ) -> TuningResult:
-    """Runs the study (see the module docstring). `plants` already holds the loop's overrides."""
+         objective: Objective = Objective(), transformations: Sequence[str] = (), storage: Optional[str] = None,
+         study_name: Optional[str] = None, progress: Optional[TextIO] = None) -> TuningResult:
+    """Runs the study (see the module docstring). `plants` already holds the loop's overrides.
+    `transformations`: the error transformations PPNARC may take (empty: the scenario's; one: that one; two:
+    searched as a categorical parameter). Progress over the trials still to run on `progress`
+    (ehservo.progress)."""
     import optuna
 
     base = plants.base().to_dict()
     spec = base["controllers"][controller]
     period = base["simulation"]["controller_period_s"]
     space = search_space(spec, period)
+    transformations = list(dict.fromkeys(transformations))
+    unknown = [t for t in transformations if t not in TRANSFORMATIONS]
+    if unknown:
+        raise TuningError(f"error transformation {unknown[0]!r} is not one of {', '.join(TRANSFORMATIONS)}")
+    if transformations and spec["type"] != "ppnarc":
+        raise TuningError(f"controller {controller} ({spec['type']}) has no error transformation to choose")
 
     def evaluate(overrides: dict) -> float:
         trial_plants = dataclasses.replace(plants, overrides=plants.overrides + tuple(overrides.items()))
-        return objective_of(run_plants(client, trial_plants, n_plants, [controller]), max_saturated_share)
+        return objective.of(run_plants(client, trial_plants, n_plants, [controller]))
 
     def gains_of(params: dict) -> dict:
-        return {f"controllers.{controller}.{g.key}": g.value(params[g.key]) for g in space}
+        out = {f"controllers.{controller}.{g.key}": g.value(params[g.key]) for g in space}
+        if transformations:
+            out[f"controllers.{controller}.error_transformation"] = params.get("error_transformation",
+                                                                              transformations[0])
+        return out
 
-    def objective(trial) -> float:
+    def trial_objective(trial) -> float:
         params = {g.key: trial.suggest_float(g.key, g.low, g.high, log=g.log) for g in space}
+        if len(transformations) > 1:
+            params["error_transformation"] = trial.suggest_categorical("error_transformation", transformations)
         return evaluate(gains_of(params))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -126,7 +195,8 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
     setup = json.dumps({"scenario": plants.text, "overrides": [list(o) for o in plants.overrides],
                         "vary": list(plants.vary), "margin": plants.margin, "plant_seed": plants.seed,
                         "plants": n_plants, "controller": controller, "sampler_seed": seed,
-                        "max_saturated_share": max_saturated_share}, sort_keys=True, default=str)
+                        "objective": dataclasses.asdict(objective), "transformations": transformations},
+                       sort_keys=True, default=str)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed),
                                 storage=storage, study_name=study_name or f"{base['name']}-{controller}",
                                 load_if_exists=storage is not None)
@@ -140,14 +210,15 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
                           "overrides, period, delay, plants, seeds, --vary, --margin or --max-saturated differ): "
                           "resume it with the same options, or give --study-name a new name")
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    start = evaluate({})
-    callbacks = []
     if progress is not None:
-        callbacks.append(lambda s, t: progress(t.number + 1, t.value if t.value is not None else math.nan,
-                                               s.best_value))
+        progress.write(f"tuning {controller}: the scenario's own gains first, on {n_plants} plants\n")
+        progress.flush()
+    start = evaluate({})
     remaining = max(0, trials - len(done))
     if remaining:
-        study.optimize(objective, n_trials=remaining, callbacks=callbacks)
+        with Progress(remaining, progress, "trials", f"tuning {controller}") as bar:
+            study.optimize(trial_objective, n_trials=remaining, callbacks=[
+                lambda s, t: bar.trial(t.number + 1, t.value if t.value is not None else math.nan, s.best_value)])
     best = study.best_trial
     history = [(t.number, t.value, dict(t.params)) for t in study.trials
                if t.state == optuna.trial.TrialState.COMPLETE]

@@ -3,6 +3,7 @@
 // validated once at load (config/scenario_file.hpp); the plant reads them, never writes.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
 
 #include "ehservo/types.hpp"
@@ -13,7 +14,7 @@ namespace ehservo {
 // valve. All off in the paper's cases: there u drives the flow directly.
 struct ValveOptions {
   bool spool_dynamics = false;
-  Scalar spool_natural_frequency_rad_s = 2.0 * 3.141592653589793 * 80.0;
+  Scalar spool_natural_frequency_rad_s = 2 * kPi * 80.0;
   Scalar spool_damping_ratio = 0.7;
   bool dead_zone = false;
   Scalar dead_zone_v = 0.0;  // half-width of the overlap, in units of u
@@ -137,6 +138,14 @@ struct CylinderParams {
     return ParameterVector(viscous_friction_n_s_per_m / m, be / m,
                            be * internal_leakage_m3_per_s_pa / m,
                            be * valve_gain_kq / m);
+  }
+
+  // The hydraulic natural frequency at position x: the mass on the two oil columns in series with the valve
+  // closed, ω_h² = βe/m·(A1²/V1 + A2²/V2), V1 = V01 + A1·x, V2 = V02 − A2·x (the volumes of eq. (1)).
+  Scalar hydraulic_natural_frequency_rad_s(Scalar x) const noexcept {
+    const Scalar v1 = volume_v01_m3 + area_a1_m2 * x, v2 = volume_v02_m3 - area_a2_m2 * x;
+    return std::sqrt(bulk_modulus_pa / mass_kg *
+                     (area_a1_m2 * area_a1_m2 / v1 + area_a2_m2 * area_a2_m2 / v2));
   }
 
   template <class V>

@@ -1,0 +1,101 @@
+"""A plant step outside RK4's stability region for the plant's fastest mode is refused before the run, naming
+simulation.plant_substeps and the substeps that would do (config/scenario_file.hpp, sim/rk4_stability.hpp):
+the refusal matches what the integrator does, no shipped scenario is refused, a Monte Carlo set whose plants
+would need it is refused before any run, and ehservo-rt --check-config refuses a rig whose --sim would."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ehservo
+from ehservo.robustness.plants import MonteCarloError, PlantSet, check_plant_set
+from ehservo.scenarios import config_root
+
+TUNED = config_root() / "cases" / "tuned" / "case2_C1_1khz_delay1.toml"
+FAST_SPOOL = {"plant.valve.spool_dynamics": True,  # 960 Hz: the top of the study's spools
+              "plant.valve.spool_natural_frequency_rad_s": 6031.9}
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "acceptance" / "scenarios" / "press_axis.toml"
+
+
+def _needed(exc: ehservo.ConfigError) -> int:
+    (issue,) = [i for i in exc.issues if i[1] == "simulation.plant_substeps"]
+    found = re.search(r"plant_substeps = (\d+) or more would do", issue[2])
+    assert found, issue[2]
+    return int(found.group(1))
+
+
+def test_the_refusal_names_the_key_the_mode_and_the_substeps_that_would_do():
+    with pytest.raises(ehservo.ConfigError) as refused:
+        ehservo.load_case(TUNED, {**FAST_SPOOL, "simulation.plant_substeps": 2})
+    (issue,) = refused.value.issues
+    assert issue[0] == str(TUNED) and issue[1] == "simulation.plant_substeps"
+    assert "2 gives a plant step of 0.0005 s, outside RK4's stability region for the spool (6031.9 rad/s" in issue[2]
+    assert "the integrator would diverge, not the controller" in issue[2]
+    needed = _needed(refused.value)
+    ehservo.load_case(TUNED, {**FAST_SPOOL, "simulation.plant_substeps": needed})
+    with pytest.raises(ehservo.ConfigError):
+        ehservo.load_case(TUNED, {**FAST_SPOOL, "simulation.plant_substeps": needed - 1})
+
+
+def test_the_refusal_is_what_the_integrator_does():
+    # One substep short of the refusal's count the plant's own RK4 grows without bound from a step of the
+    # command; at the count it settles. The check predicts the integrator, not a rule of thumb.
+    with pytest.raises(ehservo.ConfigError) as refused:
+        ehservo.load_case(TUNED, {**FAST_SPOOL, "simulation.plant_substeps": 1})
+    needed = _needed(refused.value)
+    config = ehservo.load_case(TUNED, {**FAST_SPOOL, "simulation.plant_substeps": needed})
+    plant = ehservo.AsymmetricCylinder(config)
+    init = config.to_dict()["initial_state"]
+    start = np.array([init["position_m"], init["velocity_m_s"], init["p1_pa"], init["p2_pa"], 0.0, 0.0])
+
+    def largest_spool_after(substeps: int) -> float:
+        state, largest = start.copy(), 0.0
+        with np.errstate(over="ignore", invalid="ignore"):
+            for k in range(2000):  # 2 s of the 1 kHz loop, the command held at 1 % of full opening
+                state = plant.step(state, 0.01, k * 1e-3, 1e-3, substeps)
+                largest = max(largest, abs(state[4])) if np.isfinite(state[4]) else np.inf
+        return largest
+
+    assert largest_spool_after(needed) < 0.02
+    assert largest_spool_after(needed - 1) > 1e3
+
+
+def _shipped_scenarios() -> list[Path]:
+    files = sorted(config_root().rglob("*.toml")) + [EXAMPLE]
+    return [f for f in files if re.search(r"(?m)^\[simulation\]", f.read_text(encoding="utf-8"))]
+
+
+@pytest.mark.parametrize("path", _shipped_scenarios(), ids=lambda p: p.name)
+def test_no_shipped_scenario_is_refused(path):
+    ehservo.load_case(path)
+
+
+def test_a_monte_carlo_set_whose_fast_spools_the_step_cannot_hold_is_refused_before_any_run():
+    plants = PlantSet.of_scenario(TUNED, {"simulation.plant_substeps": 2}, vary=("spool",), margin=0.0, seed=1)
+    with pytest.raises(MonteCarloError, match=r"simulation\.plant_substeps: .*or more would do"):
+        check_plant_set(plants)
+
+
+def test_ehservo_rt_check_config_refuses_a_rig_whose_sim_step_is_unstable(tmp_path):
+    for f in (config_root() / "rig").iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    scenario = tmp_path / "scenario.toml"
+    text = scenario.read_text(encoding="utf-8")
+    text = re.sub(r"(?m)^plant_substeps = 20\b", "plant_substeps = 1", text, count=1)
+    text = re.sub(r"(?m)^spool_dynamics = false", "spool_dynamics = true", text, count=1)
+    text = re.sub(r"(?m)^spool_natural_frequency_rad_s = [0-9.e]+", "spool_natural_frequency_rad_s = 3769.9", text,
+                  count=1)
+    scenario.write_text(text, encoding="utf-8")
+    rt = Path(sys.executable).with_name("ehservo-rt")
+    run = subprocess.run([str(rt), "--check-config", str(tmp_path / "rig.toml")], capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 2, run.stdout
+    assert f"{scenario}: simulation.plant_substeps: 1 gives a plant step of 0.001 s" in run.stderr
+    assert "or more would do" in run.stderr
