@@ -60,6 +60,19 @@ void bind_can(py::module_& m) {
     return py::tuple(names);
   }();
 
+  // The names of the node's phases and of the valve's states, in code order, as telemetry writes them.
+  m.attr("NODE_PHASES") = [] {
+    py::list names;
+    for (int p = 0; p <= static_cast<int>(NodePhase::kEscalated); ++p) names.append(name(static_cast<NodePhase>(p)));
+    return py::tuple(names);
+  }();
+  m.attr("VALVE_STATES") = [] {
+    py::list names;
+    for (int v = 0; v <= static_cast<int>(cia408::ValveState::kUnknown); ++v)
+      names.append(cia408::name(static_cast<cia408::ValveState>(v)));
+    return py::tuple(names);
+  }();
+
   using ControllerNode = ehservo::ControllerNode<AnyController>;
   py::class_<ControllerNode>(m, "ControllerNode",
                              "The controller as a CANopen NMT master and SYNC producer (can/controller_node.hpp).")
@@ -198,7 +211,10 @@ void bind_can(py::module_& m) {
         d["p2_pa"] = s.measurement.p2_pa;
         d["u"] = s.u;
         d["spool_actual"] = s.spool_actual;
-        d["plan_step"] = n.diagnostics().plan_step;
+        const ControllerDiagnostics& diag = n.diagnostics();
+        d["plan_step"] = diag.plan_step;
+        d["rho_m"] = diag.rho;  // the funnel ρ(t) of the prescribed-performance laws, 0 for the others
+        d["z1"] = diag.z1;
         d["fresh"] = s.fresh;
         d["valve"] = cia408::name(s.valve);
         return d;

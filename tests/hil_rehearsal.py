@@ -1,6 +1,6 @@
 """The hardware-in-the-loop rehearsal on a real SocketCAN bus (vcan0), as separate processes.
 
-Run where vcan0 exists (the host, or the VM of tools/vcan_vm.py). It records the
+Run where vcan0 exists (the host, or the VM of ehservo.vcan_vm). It records the
 whole bus with python-can's ASC logger (both directions: it is a third socket on
 the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
 
@@ -19,10 +19,12 @@ the interface) and writes RESULTS/hil.json for tests/test_hil_vcan.py:
 5. unconfirmed_with_a_failing_log: the rig killed under a controller whose telemetry
    file cannot be renamed at the end: the unconfirmed valve (exit 4) outranks the
    telemetry error (exit 1).
-6. fault_then_stop: a fault latched while running (the rig reports a NaN pressure),
-   the valve confirmed safe, then SIGTERM: exit 5.
+6. fault_then_stop: a fault latched while running (the rig reports a NaN pressure 3 s into the
+   run: active+3.0), the valve confirmed safe, then SIGTERM: exit 5.
 7. excite_slow_cylinder: `ehservo-rt --excite` runs its plan on a cylinder slow enough for the
    25 Hz rig (tests/slow_cylinder.py) to its end; tests/test_hil_vcan.py identifies θ from the log.
+8. wait_for_link: ehservo-rt started with --wait-for-link on vcan1 before vcan1 exists; the link is
+   made (down), then brought up, each once ehservo-rt has said it saw the state before.
 
 Usage: hil_rehearsal.py --rig RIG.toml --results DIR [--track-s S]
 """
@@ -36,82 +38,20 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
-import can
+from ehservo.testing.runs import SAFE_CONTROL_WORD
+from ehservo.testing.vcan import (EHSERVO_RT, SYNC, BusRecorder, control_word, rig_ready, setpoint,
+                                  start_controller, start_rig)
 
-BIN = Path(sys.executable).parent
-EHSERVO, EHSERVO_RT = str(BIN / "ehservo"), str(BIN / "ehservo-rt")
-VALVE_RPDO, VALVE_TPDO, SYNC, NMT = 0x210, 0x190, 0x080, 0x000
-SAFE_CONTROL_WORD, HOLD_CONTROL_WORD, ACTIVE_CONTROL_WORD = 0x0001, 0x0003, 0x0007
+VALVE_RPDO, VALVE_TPDO, NMT = 0x210, 0x190, 0x000
+HOLD_CONTROL_WORD, ACTIVE_CONTROL_WORD = 0x0003, 0x0007
 STATUS_DISABLED, STATUS_ACTIVE = 0x9, 0xF
-
-
-class BusRecorder:
-    """Every frame on vcan0, with its time, into an ASC file and a list."""
-
-    def __init__(self, path: Path):
-        self.bus = can.Bus(interface="socketcan", channel="vcan0", receive_own_messages=False)
-        self.writer = can.ASCWriter(str(path))
-        self.frames: list[tuple[float, int, bytes]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            msg = self.bus.recv(timeout=0.05)
-            if msg is None:
-                continue
-            self.writer.on_message_received(msg)
-            self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
-
-    def wait_for(self, predicate, timeout_s: float) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if any(predicate(f) for f in list(self.frames)):
-                return True
-            time.sleep(0.02)
-        return False
-
-    def close(self):
-        self._stop.set()
-        self._thread.join()
-        self.writer.stop()
-        self.bus.shutdown()
-
-
-def control_word(data: bytes) -> int:
-    return data[0] | (data[1] << 8)
-
-
-def setpoint(data: bytes) -> int:
-    return int.from_bytes(data[2:4], "little", signed=True)
-
-
-def start_rig(rig: Path, log: Path | None = None, faults: tuple[str, ...] = ()) -> subprocess.Popen:
-    args = [EHSERVO, "rig", "--config", str(rig), "--can", "vcan0", "--interface", "socketcan"]
-    if log:
-        args += ["--log", str(log)]
-    for spec in faults:
-        args += ["--fault", spec]
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def start_controller(rig: Path, duration_s: float, telemetry: Path) -> subprocess.Popen:
-    return subprocess.Popen([EHSERVO_RT, "--config", str(rig), "--can", "vcan0", "--duration", str(duration_s),
-                             "--log", str(telemetry)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 def spool(data: bytes) -> int:
     return setpoint(data)  # the valve's TPDO carries its actual spool where the RPDO carries the setpoint
-
-
-def rig_ready(recorder: BusRecorder, rig_node_ids, timeout_s: float) -> bool:
-    """The rig is up once every device has sent its boot-up heartbeat."""
-    return all(recorder.wait_for(lambda f, n=n: f[1] == 0x700 + n, timeout_s) for n in rig_node_ids)
 
 
 def start_running_controller(recorder: BusRecorder, rig: Path, node_ids, telemetry: Path, duration_s: float = 600.0):
@@ -133,7 +73,8 @@ def kill_the_rig_under_the_controller(rig: Path, recorder: BusRecorder, node_ids
     controller waited for: (rig ready, it ran, the kill's wall time, the controller's process and output)."""
     rig_proc = start_rig(rig)
     try:
-        ready, rt, running = start_running_controller(recorder, rig, node_ids, telemetry, track_s + 4.0)
+        # the controller runs on 8 s past the kill: its boot under emulation has taken over 4 s on a loaded machine
+        ready, rt, running = start_running_controller(recorder, rig, node_ids, telemetry, track_s + 8.0)
         time.sleep(track_s)
         t_kill = time.time()
         rig_proc.send_signal(signal.SIGKILL)
@@ -329,9 +270,10 @@ def unconfirmed_with_a_failing_log(rig: Path, results: Path, node_ids) -> dict:
 
 
 def fault_then_stop(rig: Path, results: Path, node_ids) -> dict:
-    """A NaN pressure from rig time 6 s (the controller runs by then), then SIGTERM once it is safe."""
+    """A NaN pressure from 3 s after the valve's first ACTIVE (a rig time cannot say that: the VM's start-up took
+    from 2 to over 6 s), then SIGTERM once it is safe."""
     recorder = BusRecorder(results / "bus_fault_then_stop.asc")
-    rig_proc = start_rig(rig, faults=("implausible:pressure_p1=nan@6.0",))
+    rig_proc = start_rig(rig, faults=("implausible:pressure_p1=nan@active+3.0",))
     try:
         ready, rt, running = start_running_controller(recorder, rig, node_ids, results / "telemetry_fault.csv")
         started = time.time()
@@ -377,6 +319,40 @@ def excite_slow_cylinder(results: Path) -> dict:
             "rig": str(rig), "log": str(results / "excite_vm.csv")}
 
 
+def wait_for_link(rig: Path) -> dict:
+    """ehservo-rt on vcan1, which does not exist yet: vcan1 made once it says it waits, brought up once it says it
+    is down; then it goes on to its start-up (nothing answers on vcan1) until its --duration ends."""
+    rt = subprocess.Popen([EHSERVO_RT, "--config", str(rig), "--can", "vcan1", "--wait-for-link", "60",
+                           "--duration", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+
+    def until(text: str) -> bool:
+        for line in rt.stdout:
+            lines.append(line)
+            if text in line:
+                return True
+        return False
+
+    made = ""
+    try:
+        waiting = until("is absent: waiting up to 60 s")
+        if waiting:  # root's (the VM's): elsewhere the test says so
+            made = subprocess.run(["ip", "link", "add", "dev", "vcan1", "type", "vcan"], capture_output=True,
+                                  text=True).stderr
+        down = waiting and not made and until("is down after")
+        if down:
+            subprocess.run(["ip", "link", "set", "vcan1", "up"], check=True)
+        else:
+            rt.kill()
+        rest, _ = rt.communicate(timeout=120)
+    finally:
+        if rt.poll() is None:
+            rt.kill()
+        subprocess.run(["ip", "link", "del", "dev", "vcan1"], capture_output=True)
+    return {"saw_absent": waiting, "link_not_made": made, "saw_down": down, "controller_exit": rt.returncode,
+            "controller_output": "".join(lines) + rest}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rig", type=Path, required=True)
@@ -387,22 +363,29 @@ def main() -> int:
 
     can_map = core.load_rig(str(args.rig)).can_map()
     node_ids = [can_map[d]["node_id"] for d in ("valve", "position_sensor", "pressure_p1", "pressure_p2")]
-    started = time.monotonic()
-    out = {
-        "track_then_kill_rig": track_then_kill_rig(args.rig, args.results, node_ids, args.track_s),
-        "kill_controller": kill_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0),
-                                           can_map["bus"]["controller_node_id"]),
-        "stop_controller": {name: stop_controller(args.rig, args.results, node_ids, min(args.track_s, 3.0),
-                                                  getattr(signal, name)) for name in ("SIGTERM", "SIGHUP")},
-        "restart_controller": restart_controller(args.rig, args.results, node_ids, min(args.track_s, 2.0),
-                                                 can_map["bus"]["controller_node_id"]),
-        "unconfirmed_with_a_failing_log": unconfirmed_with_a_failing_log(args.rig, args.results, node_ids),
-        "fault_then_stop": fault_then_stop(args.rig, args.results, node_ids),
-        "excite_slow_cylinder": excite_slow_cylinder(args.results),
-        "wall_s": time.monotonic() - started,
-        "in_vm": os.environ.get("VCAN_VM") == "1",
+    controller_id = can_map["bus"]["controller_node_id"]
+    short_s = min(args.track_s, 3.0)
+    scenarios = {
+        "track_then_kill_rig": lambda: track_then_kill_rig(args.rig, args.results, node_ids, args.track_s),
+        "kill_controller": lambda: kill_controller(args.rig, args.results, node_ids, short_s, controller_id),
+        "stop_controller": lambda: {name: stop_controller(args.rig, args.results, node_ids, short_s,
+                                                          getattr(signal, name)) for name in ("SIGTERM", "SIGHUP")},
+        "restart_controller": lambda: restart_controller(args.rig, args.results, node_ids, min(args.track_s, 2.0),
+                                                         controller_id),
+        "unconfirmed_with_a_failing_log": lambda: unconfirmed_with_a_failing_log(args.rig, args.results, node_ids),
+        "fault_then_stop": lambda: fault_then_stop(args.rig, args.results, node_ids),
+        "excite_slow_cylinder": lambda: excite_slow_cylinder(args.results),
+        "wait_for_link": lambda: wait_for_link(args.rig),
     }
-    (args.results / "hil.json").write_text(json.dumps(out, indent=2))
+    started = time.monotonic()
+    out = {"in_vm": os.environ.get("VCAN_VM") == "1"}
+    for name, scenario in scenarios.items():
+        began = time.monotonic()
+        out[name] = scenario()
+        out.setdefault("scenario_wall_s", {})[name] = time.monotonic() - began
+        out["wall_s"] = time.monotonic() - started
+        # after each: a rehearsal cut short by its time-out leaves what it did
+        (args.results / "hil.json").write_text(json.dumps(out, indent=2))
     return 0
 
 

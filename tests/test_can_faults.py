@@ -405,6 +405,31 @@ def test_a_device_that_boots_after_the_controller_is_started_and_the_loop_runs(b
     assert np.all(phase[start:] == "running") and rig.nmt["pressure_p2"] == "OPERATIONAL"
 
 
+@pytest.mark.parametrize("boot_s", [0.0, 0.3, 0.6])
+def test_a_fault_timed_from_the_run_comes_that_long_into_it_however_long_the_start_up(boot_s):
+    # A rig time cannot say "2 s into the run" when the start-up's length varies (the VM's did, 2 to over
+    # 6 s); active+T can: the run's first SYNC is the one after the status that first says ACTIVE; the
+    # NaN from T after it, each SYNC's value seen by the node the tick after.
+    faults = ["implausible:pressure_p1=nan@active+0.05..active+0.06"] + (
+        [f"power-on:position_sensor@{boot_s}"] if boot_s else [])
+    result = run_in_process(RIG, boot_s + 0.4, faults=faults)
+    run = result["rig"].valve_states.index("ACTIVE") + 1
+    if boot_s:
+        assert run > periods(boot_s)
+    assert np.flatnonzero(np.isnan(result["p1"]))[0] == run + periods(0.05) + 1  # (the window's end: test_rig.py)
+    latched = next(k for k, f in enumerate(result["faults_trace"]) if f)
+    assert result["faults_trace"][latched] == ["implausible_p1"] and latched == run + periods(0.05) + 1
+    assert result["faults"] == ["implausible_p1"]
+
+
+def test_a_one_off_fault_at_the_runs_first_sync_happens():
+    # emcy (and reboot) are sent before the valve's part of a SYNC: at active+0 they too must come.
+    result = run_in_process(RIG, 0.4, faults=["emcy:pressure_p1=0x5000@active+0"])
+    run = result["rig"].valve_states.index("ACTIVE") + 1
+    latched = next(k for k, f in enumerate(result["faults_trace"]) if f)
+    assert result["faults"] == ["device_emcy_p1"] and latched == run + 1
+
+
 def test_a_device_rebooting_while_enabling_is_started_again():
     reboot_s = (RUNNING_FROM - 2) * H  # the valve's walk has begun
     result = run_in_process(RIG, 0.3, faults=[f"reboot:valve@{reboot_s}"])

@@ -187,14 +187,32 @@ def test_simultaneous_faults_still_send_the_safe_state_first_and_report_every_fa
     assert emcy == len(latched) == loop.node.counters["emcy_sent"]
 
 
-def test_valve_leaving_active_while_running_is_a_fault_but_not_in_its_answer_to_the_first_running_sync():
+def test_valve_leaving_active_while_running_is_a_fault_but_not_while_its_status_may_predate_the_first_active():
+    # The status answering the first running SYNC predates the first ACTIVE; a device late by up to
+    # stale_sync_periods SYNCs (the age its data may have) may still report HOLD that long (the VM's rig did)
     loop = Loop()
     loop.enable()
-    loop.step([valve_status(HOLD)])  # sampled at the first running SYNC: may predate the first ACTIVE
-    assert loop.node.faults == [] and loop.node.phase == "running"
-    out = loop.step([valve_status(HOLD)])
+    valve_tpdo = MAP["valve"]["tpdo_cob_id"]
+
+    def late_valve_step():  # the valve's own answers held back: what it reports is still the HOLD of before
+        loop.answers = [f for f in loop.answers if f.id != valve_tpdo]
+        return loop.step([valve_status(HOLD)])
+
+    for _ in range(MAP["bus"]["stale_sync_periods"]):
+        late_valve_step()
+        assert loop.node.faults == [] and loop.node.phase == "running"
+    out = late_valve_step()
     assert loop.node.faults == ["valve_not_active"]
     assert [control_word(f) for f in valve_rpdos(out)] == [(0x1, 0)]
+
+
+def test_a_valve_back_in_hold_after_reporting_active_is_a_fault_at_once_even_inside_the_grace():
+    loop = Loop()
+    loop.enable()
+    loop.step([valve_status(ACTIVE)])  # its first running answer already ACTIVE
+    assert loop.node.faults == []
+    loop.step([valve_status(HOLD)])  # well inside stale_sync_periods, but no longer a status from before
+    assert loop.node.faults == ["valve_not_active"]
 
 
 def test_undecodable_valve_status_is_a_fault_in_any_phase():

@@ -1,7 +1,7 @@
 """ehservo-rt and `ehservo rig` as separate processes on a real SocketCAN bus (vcan0).
 
 This host's kernel has no CAN, so the rehearsal (tests/hil_rehearsal.py) runs in the
-VM of tools/vcan_vm.py; where the host has vcan it runs here directly. Under the
+VM of ehservo.vcan_vm; where the host has vcan it runs here directly. Under the
 VM's emulated CPU the Python rig cannot answer 1000 SYNCs a second, so there it uses
 firmware_config/rig/rig_vm.toml: the same network at 25 Hz with the PID. On a host with vcan
 it uses the real firmware_config/rig/rig.toml at 1 kHz with PPNARC.
@@ -11,10 +11,10 @@ The bus logs (ASC) and the controller's telemetry are kept in build/test-artifac
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -22,13 +22,10 @@ import numpy as np
 import pytest
 
 import ehservo
+from ehservo import vcan_vm
 from ehservo.can_loop import run_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("vcan_vm", ROOT / "tools" / "vcan_vm.py")
-vcan_vm = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(vcan_vm)
-
 pytestmark = pytest.mark.vm
 ARTIFACTS = ROOT / "build" / "test-artifacts" / "hil"
 
@@ -38,13 +35,21 @@ def rehearsal(tmp_path_factory):
     results = tmp_path_factory.mktemp("hil")
     native = vcan_vm.host_has_vcan()
     rig = ROOT / "firmware_config" / "rig" / "rig.toml" if native else ROOT / "firmware_config" / "rig" / "rig_vm.toml"
-    run = vcan_vm.run_with_vcan(
-        [sys.executable, str(ROOT / "tests" / "hil_rehearsal.py"), "--rig", str(rig), "--results", str(results)],
-        cwd=ROOT, timeout=600, results=results)
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    for f in results.iterdir():
-        if f.is_file():  # log_is_a_directory is one on purpose
-            shutil.copy(f, ARTIFACTS / f.name)
+    try:
+        run = vcan_vm.run_with_vcan(
+            [sys.executable, str(ROOT / "tests" / "hil_rehearsal.py"), "--rig", str(rig), "--results", str(results)],
+            cwd=ROOT, timeout=600, results=results)
+    except subprocess.TimeoutExpired as timeout:  # hil.json holds the scenarios done: name them
+        done = json.loads((results / "hil.json").read_text()) if (results / "hil.json").is_file() else {}
+        said = "".join(x.decode(errors="replace") if isinstance(x, bytes) else x
+                       for x in (timeout.output, timeout.stderr) if x)  # bytes from subprocess.run natively
+        pytest.fail(f"the rehearsal timed out after {timeout.timeout:g} s; done (wall s): "
+                    f"{done.get('scenario_wall_s', {})}\n{said}")
+    finally:
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        for f in results.iterdir():
+            if f.is_file():  # log_is_a_directory is one on purpose
+                shutil.copy(f, ARTIFACTS / f.name)
     assert run.returncode == 0, run.stdout + run.stderr
     data = json.loads((results / "hil.json").read_text())
     data["rig"] = ehservo._core.load_rig(str(rig))
@@ -82,7 +87,8 @@ def test_killing_the_rig_drives_the_controller_to_safe_state_within_the_configur
     assert r["syncs_from_last_rig_frame_to_safe_rpdo"] is not None, r["controller_output"]
     assert r["syncs_from_last_rig_frame_to_safe_rpdo"] <= bound
     assert r["all_rpdo_after_safe_are_safe"]
-    assert r["final_phase"] == "safe" and r["final_faults"] != 0
+    # safe, or escalated if the run lasted past safe_state_periods after the fault (nothing answers)
+    assert r["final_phase"] in ("safe", "escalated") and r["final_faults"] != 0
     assert "fault latched: stale_" in r["controller_output"]
     # with the rig gone nothing reports the valve safe: the node escalates, ehservo-rt says so, exit 4
     assert r["controller_exit"] == 4 and "did not report its safe state" in r["controller_output"]
@@ -112,7 +118,7 @@ def test_a_stopped_controller_exits_once_the_valve_reports_disabled(rehearsal, s
     r = rehearsal["stop_controller"][signame]
     assert r["rig_ready"] and r["controller_reached_running"], r["controller_output"]
     out = r["controller_output"]
-    assert "stopped by signal" in out and "the valve reports its safe state (DISABLED)" in out
+    assert "stopped by signal" in out and "the valve reports its safe state (DISABLED)" in out, out
     assert r["controller_exit"] == 0
     assert r["last_rpdo_control_word"] == 0x0001 and r["last_rpdo_setpoint"] == 0
     assert r["last_valve_status"] == 0x9  # DISABLED, as the rig's valve reports it
@@ -150,22 +156,29 @@ def test_an_unconfirmed_valve_outranks_a_telemetry_error_in_the_exit_status(rehe
     r = rehearsal["unconfirmed_with_a_failing_log"]
     assert r["rig_ready"] and r["controller_reached_running"], r["controller_output"]
     out = r["controller_output"]
-    assert "cannot write telemetry" in out and "rename failed" in out
-    assert "did not report its safe state" in out and "Escalated" in out
-    assert r["controller_exit"] == 4
+    assert "cannot write telemetry" in out and "rename failed" in out, out
+    assert "did not report its safe state" in out and "Escalated" in out, out
+    assert r["controller_exit"] == 4, out
 
 
 def test_a_fault_with_the_valve_confirmed_safe_exits_5(rehearsal):
     r = rehearsal["fault_then_stop"]
     assert r["rig_ready"] and r["controller_reached_running"] and r["safe_rpdo_seen"], r["controller_output"]
     out = r["controller_output"]
-    assert "fault latched: implausible_p1" in out and "the valve reports its safe state" in out
-    assert r["controller_exit"] == 5
+    assert "fault latched: implausible_p1" in out and "the valve reports its safe state" in out, out
+    assert r["controller_exit"] == 5, out
 
 
 def test_an_excitation_run_over_socketcan_identifies_the_cylinder(rehearsal, tmp_path):
     # ehservo-rt --excite against the simulated rig over vcan0, the plan run to its end, then ehservo identify
-    # on its log: θ within 10 % of the slow cylinder's, every component in the written box.
+    # on its log: the least-squares θ1, θ2, θ4 within 10 % of the slow cylinder's (as in process,
+    # test_identification.py), every component in the written box. θ1 once failed here and the VM's timing was
+    # blamed; the cause was the slide's friction, then 150 N·s/m on 28 t: θ1 = b/m = 0.005 /s moved nothing the
+    # acceleration could show. With b/m as the rig's (tests/slow_cylinder.py), two VM runs estimated every θ
+    # within 2 %. What is written also passes the trust gates (a whitened residual's lag 1 at most 0.5), which
+    # the rig's noise-free data pass or fail by chance: one CI run's chamber equation had lag 1 = 0.83 with θ2,
+    # θ4 estimated within 0.4 %, and its θ2 … θ4 were written at the prior, as the gate says. The gates are
+    # tested on noisy logs in process; here the estimate is what shows that the log over the bus is right.
     from ehservo import identification
 
     r = rehearsal["excite_slow_cylinder"]
@@ -175,7 +188,24 @@ def test_an_excitation_run_over_socketcan_identifies_the_cylinder(rehearsal, tmp
     result = identification.identify([Path(r["log"])], rig, tmp_path / "identified")
     truth = np.array(ehservo._core.AsymmetricCylinder(ehservo._core.load_rig(str(rig)).scenario).theta)
     for i in (0, 1, 3):  # θ1, θ2, θ4
-        assert result.identified[i] and abs(result.theta[i] / truth[i] - 1) < 0.10, (i, result.theta[i], truth[i])
+        estimate = result.theta_estimate[i]
+        assert abs(estimate / truth[i] - 1) < 0.10, (i, estimate, truth[i], result.identified)
+        assert result.theta[i] == (estimate if result.identified[i] else result.theta_prior[i])
     assert (result.theta_min <= truth).all() and (truth <= result.theta_max).all()
     assert (tmp_path / "identified" / "identified.toml").is_file()
 
+
+
+def test_the_controller_waits_for_its_can_link_saying_each_state_then_runs_on_it(rehearsal):
+    r = rehearsal["wait_for_link"]
+    if r["link_not_made"]:
+        pytest.skip(f"vcan1 could not be made here: {r['link_not_made']}")
+    out = r["controller_output"]
+    assert r["saw_absent"] and r["saw_down"], out
+    lines = [line for line in out.splitlines() if "CAN interface vcan1" in line]
+    assert lines[0] == "ehservo-rt: CAN interface vcan1 is absent: waiting up to 60 s for it to be up"
+    assert re.fullmatch(r"ehservo-rt: CAN interface vcan1 is down after [0-9.]+ s", lines[1])
+    assert re.fullmatch(r"ehservo-rt: CAN interface vcan1 is up after [0-9.]+ s", lines[2])
+    # then the bus opened and the start-up began on it (nothing answers there: no device ever boots up)
+    assert "SocketCAN vcan1" in out.split(lines[2], 1)[1], out
+    assert "error: CAN interface" not in out, out

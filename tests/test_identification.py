@@ -1,6 +1,6 @@
 """Offline identification of θ (ehservo.identification) from logs of the real plant: θ1, θ2, θ4 within 10 % on
 plants inside and beyond Table 2's box, with the written box holding the true θ; without noise, θ to the method's
-own error; the 95 % intervals of θ2, θ4 covering the truth at their nominal rate; a hold without excitation
+own error; the 95 % intervals of θ1 … θ4 covering the truth at their nominal rate; a hold without excitation
 identifying nothing and writing the prior; bad logs refused with the file named; a failure leaving nothing behind."""
 
 from __future__ import annotations
@@ -115,13 +115,14 @@ def test_the_not_identified_rule_and_the_box_rule():
     np.testing.assert_allclose(low, [0.0, 2e5, 0.0, 0.02])  # θ2, θ4 kept at a tenth of θ̂ above 0
 
 
-def test_the_95_percent_intervals_of_theta2_and_theta4_cover_the_truth(tmp_path):
+def test_the_95_percent_intervals_of_theta_cover_the_truth(tmp_path):
     # 60 short runs, each on a plant drawn from 0.6 to 1.6 times Table 1's βe, kq, b, Ci (inside and beyond the
     # box), with their own excitation and noise. If the intervals hold, the count covered is Binomial(60, 0.95):
     # mean 57, σ 1.7, and fewer than 51 (85 %) has probability 7e-4. Coverage alone cannot see intervals too wide
-    # (60 of 60 has probability 5 %), so the standardised errors (θ̂ − θ)/SE must also spread within 0.7-1.3
-    # (1 ± 3.3 of its sampling σ, 1/√120) about a mean within ±0.5 (±3.9 of 1/√60). A bias beyond the noise (the
-    # valve's roots of x_v ≥ 0 used for x_v < 0, the left side left unfiltered) moves that mean by several.
+    # (60 of 60 has probability 5 %), so each θ_i's standardised errors (θ̂ − θ)/SE must also spread within
+    # 0.7-1.3 (1 ± 3.3 of its sampling σ, 1/√120) about a mean within ±0.5 (±3.9 of 1/√60). A bias beyond the
+    # noise (the valve's roots of x_v ≥ 0 used for x_v < 0, the left side left unfiltered) moves that mean by
+    # several.
     rng = np.random.default_rng(11)
     known = equations.KnownModel.from_scenario(ehservo.load_case(RIG_SCENARIO).to_dict())
     z = []
@@ -132,8 +133,8 @@ def test_the_95_percent_intervals_of_theta2_and_theta4_cover_the_truth(tmp_path)
         truth = excitation_log(path, overrides, 100 + seed, seconds=2.5, rms=0.3 / factors[1] ** 0.5)
         log = identification.read_log(path)
         est = identification.estimate(log.segments, known, log.period_s)
-        names = ("theta2", "theta4")
-        z.append((est.column("estimate", names) - truth[[1, 3]]) / est.column("standard_error", names))
+        names = ("theta1", "theta2", "theta3", "theta4")
+        z.append((est.column("estimate", names) - truth) / est.column("standard_error", names))
     z = np.array(z)
     covered = (np.abs(z) < 1.96).mean(axis=0)
     assert np.all(covered >= 0.85), covered

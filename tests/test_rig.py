@@ -388,6 +388,23 @@ def drain(bus):
 # -- ehservo rig ----------------------------------------------------------------------
 
 
+def test_faults_timed_from_the_run_are_checked_when_given_and_begin_after_the_first_active_only():
+    schedule = rig.FaultSchedule(_core.load_rig(str(RIG)).can_map(), 1e-3)
+    # refused when given, in the times as written: not at the valve's first ACTIVE, mid-run
+    with pytest.raises(rig.RigError, match="cannot carry nan"):
+        schedule.add("implausible:position_sensor=nan@active+0.01")
+    with pytest.raises(rig.RigError, match=r"until_s = 0.0102 s must come at least one SYNC after at_s = 0.0101 s"):
+        schedule.add("freeze:valve@active+0.0101..active+0.0102")
+    with pytest.raises(rig.RigError, match="must be a finite rig time >= 0"):
+        schedule.add(rig.FaultSpec("freeze", -0.05, device="valve", after_active=True))
+    schedule.add("freeze:valve@active+0.01..active+0.02")
+    assert len(schedule.waiting) == 1 and not any(schedule.frozen("valve", k) for k in range(1000))
+    schedule.valve_active(100)  # the status of SYNC 100 says ACTIVE: the run begins with SYNC 101
+    schedule.valve_active(500)  # ACTIVE again after a fault and a reset: the run began before
+    assert schedule.run_sync == 101 and schedule.waiting == []
+    assert [k for k in range(1000) if schedule.frozen("valve", k)] == list(range(111, 121))
+
+
 @pytest.mark.parametrize("args, message", [
     (["--fault", "freeze:valve"], "no '@TIME'"),
     (["--fault", "explode@1.0"], "unknown kind 'explode'"),
@@ -399,6 +416,9 @@ def drain(bus):
     (["--fault", "sdo-abort:valve@0"], "expected sdo-abort:DEVICE=INDEX@T"),
     (["--fault", "sdo-abort:valve=0x6000@0"], "an object the controller configures"),
     (["--fault", "emcy:valve=0x5000@0..1"], "takes no '..END'"),
+    (["--fault", "power-on:valve@active+1.0"], "power-on comes before the valve can be ACTIVE"),
+    (["--fault", "freeze:valve@active+"], "active+ needs a time in seconds"),
+    (["--fault", "freeze:valve@active+1.0..2.0"], "must both be rig times or both active+T"),
     (["--duration", "-1"], "--duration must be"),
     (["--log", "bus.txt"], "suffix must be .asc or .blf"),
     (["--interface", "pcan"], "invalid choice"),
@@ -422,7 +442,7 @@ def test_rig_cli_stops_cleanly_on_a_signal_and_flushes_the_log(tmp_path, signum)
     log = tmp_path / "bus.asc"
     proc = subprocess.Popen(
         [sys.executable, "-m", "ehservo", "rig", "--config", str(RIG), "--can", "rig-signal-test",
-         "--interface", "virtual", "--log", str(log), "--fault", "garbage@1.0"],
+         "--interface", "virtual", "--log", str(log), "--fault", "garbage@1.0", "--fault", "freeze:valve@active+1.0"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ready = proc.stdout.readline()  # printed once the devices have booted
@@ -435,6 +455,7 @@ def test_rig_cli_stops_cleanly_on_a_signal_and_flushes_the_log(tmp_path, signum)
             proc.wait()
     assert proc.returncode == 0, err
     assert "stopped by signal at rig time 0 s after 0 SYNCs; valve INIT" in out
+    assert "1 fault(s) timed from the run never began: the valve never reported ACTIVE" in out
     lines = log.read_text().splitlines()
     assert lines[-1] == "End TriggerBlock"
     assert sum(" Tx   d 1 00" in line for line in lines) == 4  # the four boot-up messages

@@ -56,6 +56,8 @@ def test_sim_loop_tracks_and_reports_its_timing(tmp_path):
         (["--check-config", RIG, "--sim"], "--check-config takes no other option"),
         (["--config", RIG, "--sim", "--duration", "abc"], "--duration expects a number"),
         (["--config", RIG, "--sim", "--bogus"], "unknown argument '--bogus'"),
+        (["--config", RIG, "--can", "vcan0", "--wait-for-link", "-1"], "--wait-for-link must lie in [0, 3600] s"),
+        (["--config", RIG, "--sim", "--wait-for-link", "1"], "--wait-for-link is for the bus"),
         (["--config", RIG, "--sim", "--priority", "120"], "--priority must lie in [1, 99]"),
     ],
 )
@@ -63,6 +65,21 @@ def test_bad_arguments_exit_2_with_the_reason(args, message):
     run = rt(*args)
     assert run.returncode == 2
     assert message in run.stderr
+
+
+def test_help_describes_every_option_the_parser_knows_and_the_exit_codes():
+    source = (Path(__file__).resolve().parents[1] / "apps" / "ehservo_rt.cpp").read_text(encoding="utf-8")
+    known = set(re.findall(r'a == "(--[a-z-]+)"', source))
+    assert {"--config", "--can", "--sim", "--excite", "--check-config", "--help"} <= known
+    run = rt("--help")
+    assert run.returncode == 0 and run.stderr == ""
+    described = {m for m in re.findall(r"(?m)^  (?:-h, )?(--[a-z-]+) ", run.stdout)}
+    assert described == known, (known - described, described - known)
+    for code in range(6):
+        assert re.search(rf"(?m)^\s+(before the loop: )?{code}\s", run.stdout), code
+    page = (Path(__file__).resolve().parents[1] / "packaging" / "ehservo-rt.1").read_text(encoding="utf-8")
+    for flag in known - {"--help"}:
+        assert flag.replace("-", r"\-") in page, flag  # the man page has it too
 
 
 def test_one_version_everywhere():
@@ -156,11 +173,13 @@ def test_duration_inf_runs_until_a_signal_and_logs_every_period_through_the_ring
     with log.open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == written == periods and dropped == 0
-    # One row a period from t = 0, each at a whole period: an overrun on a loaded machine skips periods (counted
-    # in the time), it never moves a row off the grid.
+    # One row a period, each at a whole period: an overrun on a loaded machine skips periods (counted in the
+    # time, the first one too: one CI run's first row was at 1 ms), it never moves a row off the grid.
+    skipped = int(re.search(r"skipped periods (\d+)", out)[1])
     t = np.array([float(r["t_s"]) for r in rows])
-    assert t[0] == 0.0 and (np.diff(t) > 0).all()
     np.testing.assert_allclose(t / 1e-3, np.round(t / 1e-3), atol=1e-3)
+    k = np.round(t / 1e-3).astype(int)
+    assert (np.diff(k) >= 1).all() and k[-1] == periods + skipped - 1 and k[0] <= skipped, (k[:3], periods, skipped)
     assert not log.with_name(log.name + ".partial").exists()
 
 
@@ -220,6 +239,35 @@ def test_without_can_or_sim_the_rig_files_interface_is_used():
     run = rt("--config", RIG, "--duration", 0.1)
     assert run.returncode == 1
     assert "can0" in run.stderr and "does this kernel have CAN support?" in run.stderr
+
+
+@pytest.mark.skipif(not _host_has_can(), reason="a kernel without CAN refuses an absent interface at once (below)")
+def test_an_absent_can_interface_is_waited_for_then_named():
+    run = rt("--config", RIG, "--can", "nosuch0", "--wait-for-link", 0.3, "--duration", 0.1)
+    assert run.returncode == 1
+    assert run.stdout == "ehservo-rt: CAN interface nosuch0 is absent: waiting up to 0.3 s for it to be up\n"
+    assert run.stderr == "ehservo-rt: error: CAN interface nosuch0: absent (waited 0.3 s)\n"
+
+
+@pytest.mark.skipif(_host_has_can(), reason="this host has CAN: an absent interface is waited for (above)")
+def test_on_a_kernel_without_can_an_absent_interface_is_refused_at_once_saying_why():
+    run = rt("--config", RIG, "--can", "nosuch0", "--wait-for-link", 3600, "--duration", 0.1)
+    assert run.returncode == 1 and run.stdout == ""  # no wait: no interface can come
+    assert run.stderr.startswith("ehservo-rt: error: CAN interface nosuch0: absent; socket(PF_CAN, SOCK_RAW, CAN_RAW)")
+    assert "does this kernel have CAN support?" in run.stderr
+
+
+def test_a_name_that_cannot_be_an_interface_is_refused_at_once():
+    run = rt("--config", RIG, "--can", "x" * 16, "--wait-for-link", 3600, "--duration", 0.1)
+    assert run.returncode == 1 and run.stdout == ""
+    assert run.stderr == f"ehservo-rt: error: CAN interface {'x' * 16}: not a valid interface name\n"
+
+
+def test_an_interface_that_is_not_can_is_refused_at_once_whatever_the_wait():
+    # an hour's wait: were it waited for, the run would time out
+    run = rt("--config", RIG, "--can", "lo", "--wait-for-link", 3600, "--duration", 0.1)
+    assert run.returncode == 1 and run.stdout == ""
+    assert run.stderr == "ehservo-rt: error: CAN interface lo: not a CAN interface (hardware type 772)\n"
 
 
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None, reason="needs root to drop to nobody")

@@ -106,7 +106,8 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
     excitation_overrides: (dotted key, TOML value) pairs for the plan (``load_excitation``).
 
     Returns numpy arrays per tick — t, t_run, x1d, x1, e = x1 − x1d, x2, p1, p2, spool (the valve's
-    actual spool) (all as the node saw them: x1 is the position it used, from the previous SYNC), u,
+    actual spool) (all as the node saw them: x1 is the position it used, from the previous SYNC), u, rho (the
+    funnel ρ of a prescribed-performance controller, NaN for the others),
     step (the excitation plan's step, −1 none), phase, valve (the valve
     state the node decoded), control_word and setpoint_counts of the valve RPDO it sent
     (−1 if none), emcy_sent, safe_confirmed (after each tick's receive) — the per-tick lists samples, faults_trace, counters_trace,
@@ -242,6 +243,7 @@ def run_in_process(rig_path: str | Path, duration_s: float, *, faults: Sequence 
         "p1": column("p1_pa"),
         "p2": column("p2_pa"),
         "spool": column("spool_actual"),
+        "rho": column("rho_m"),
         "step": column("plan_step"),
         "phase": np.array(phases),
         "valve": np.array(valves),

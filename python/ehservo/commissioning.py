@@ -47,14 +47,14 @@ def ehservo_rt() -> Path:
 def excite(rig: Path, plan: Path, log: Path, *, can: Optional[str], progress: Optional[TextIO]) -> str:
     """Runs the plan with ehservo-rt (--sim when `can` is None) into `log`, with a progress bar over the plan's
     periods (start-up first); returns its output. A run that does not end with the plan done is an error."""
-    from ehservo.robustness.runner import Progress
+    from ehservo.progress import Progress
 
     rig_config = _core.load_rig(str(rig))
     period = rig_config.can_map()["bus"]["sync_period_s"]
     total = round(_core.load_excitation(str(plan), rig_config).duration_s / period)
     command = [str(ehservo_rt()), "--config", str(rig), "--excite", str(plan), "--log", str(log)]
     command += ["--sim"] if can is None else ["--can", can]
-    bar = Progress(total, progress, "periods")
+    bar = Progress(total, progress, "periods", "excitation")
     done = 0
     with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
         partial = log.with_name(log.name + ".partial")
@@ -64,9 +64,10 @@ def excite(rig: Path, plan: Path, log: Path, *, can: Optional[str], progress: Op
             bar.advance(max(0, min(rows, total) - done))
             done = max(done, min(rows, total))
         output = proc.stdout.read() if proc.stdout else ""
-    bar.advance(max(0, total - done) if proc.returncode == 0 else 0)
-    bar.close()
-    if proc.returncode != 0 or "excitation plan done" not in output:
+    finished = proc.returncode == 0 and "excitation plan done" in output
+    bar.advance(max(0, total - done) if finished else 0)
+    bar.close(failed=not finished)
+    if not finished:
         raise CommissioningError(f"the excitation did not run to its end (ehservo-rt exit {proc.returncode}):\n"
                                  + output.strip())
     return output
@@ -106,13 +107,8 @@ def tune(identified: Path, controller: str, period_s: float, out_dir: Path, *, t
     check_plant_set(tuning_set)
     tuning_dir, check_dir = out_dir / "tuning", out_dir / "check"
 
-    def trial(number: int, value: float, best: float) -> None:
-        if progress is not None:
-            progress.write(f"  trial {number}: {value:.4g} (best {best:.4g})\n")
-            progress.flush()
-
     with dask_client(workers, scheduler) as client:
-        result = tuning.tune(client, tuning_set, plants, controller, trials, seed, progress=trial)
+        result = tuning.tune(client, tuning_set, plants, controller, trials, seed, progress=progress)
         tuned = load_case_text(tuning_set.text, tuning_set.name, {**dict(tuning_set.overrides), **result.overrides})
         header = (f"{base.name}: {controller}'s gains tuned by `ehservo commission` on {plants} plants of the "
                   f"identified box (seed {seed}), {trials} trials, period {period_s:g} s, delay 1. Objective "
@@ -130,7 +126,8 @@ def tune(identified: Path, controller: str, period_s: float, out_dir: Path, *, t
         for label, path in (("identified", identified), ("tuned", tuning_dir / "tuned.toml")):
             check_set = PlantSet.of_scenario(path, loop_overrides(load_case(path), period_s, 1), vary=VARY,
                                              margin=0.0, seed=seed + 1)
-            for r in run_plants(client, check_set, check_plants, [controller], progress=progress):
+            for r in run_plants(client, check_set, check_plants, [controller], progress=progress,
+                                label=f"check {controller} ({label})"):
                 rows.append({**r, "controller": f"{controller} ({label})", "label": f"{r['label']} ({label})"})
     keys = [f"{controller} (identified)", f"{controller} (tuned)"]
     stats = mc_report.statistics(rows, keys)

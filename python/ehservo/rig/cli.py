@@ -56,6 +56,9 @@ def run_cli(*, config: str, channel: Optional[str] = None, interface: str = "soc
                       f"{rig.record.valve_state}, last control word "
                       f"{'none' if cw is None else f'0x{cw:04X}'}; {rig.record.frames_received} frames in, "
                       f"{rig.record.frames_sent} out{f'; log {log}' if log else ''}\n")
+            if rig.faults.waiting:
+                out.write(f"ehservo rig: {len(rig.faults.waiting)} fault(s) timed from the run never began: the valve "
+                          f"never reported ACTIVE\n")
             for _, device, silent, before, limit in rig.record.consumer_trips:
                 out.write(f"ehservo rig: {device}'s heartbeat consumer tripped: the controller silent {silent:.6f} s "
                           f"at this check, {'-' if before is None else f'{before:.6f}'} s at the one before; "

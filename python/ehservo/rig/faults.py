@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Optional
 
 import can
@@ -35,13 +35,17 @@ FAULT_KINDS = ("drop-heartbeat", "freeze", "garbage", "valve-fault", "implausibl
 CONFIGURED_OBJECTS = (0x1016, 0x1017, 0x1029, 0x1400, 0x1600, 0x1800, 0x1A00, 0x2100, 0x6042, 0x6043)
 ABORT_READ_ONLY = 0x06010002  # CiA 301: attempt to write a read only object
 
+# A fault time counted from the SYNC after the one whose status first says ACTIVE (the first SYNC of the run: the
+# node runs on that status), so that "T s into the run" means that however long the start-up took.
+AFTER_ACTIVE = "active+"
 FAULT_SPEC_HELP = (
     "drop-heartbeat:DEVICE@T[..T2], freeze:DEVICE@T[..T2], garbage[:COUNT[,SEED]]@T, valve-fault@T, "
     "implausible:DEVICE[.SIGNAL]=VALUE@T[..T2], valve-not-ready@T[..T2], valve-ignores-rpdo@T[..T2], "
     "reboot:DEVICE@T, power-on:DEVICE@T, "
     "emcy:DEVICE=CODE@T, bus-off@T, error-passive@T, bus-error@T, identity:DEVICE=VENDOR_ID@T[..T2], "
     "sdo-abort:DEVICE=INDEX@T[..T2] "
-    f"(DEVICE one of {', '.join(DEVICES)}; T rig time in s)")
+    f"(DEVICE one of {', '.join(DEVICES)}; T rig time in s, or {AFTER_ACTIVE}T: T s into the run, counted from "
+    f"the SYNC after the valve's first ACTIVE status, with ..{AFTER_ACTIVE}T2 for its end)")
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,7 @@ class FaultSpec:
     #                                sdo-abort: the index
     count: int = 16
     seed: int = 0
+    after_active: bool = False  # at_s and until_s count from the first SYNC of the run (AFTER_ACTIVE)
 
 
 def _spec_seconds(spec: str, text: str) -> float:
@@ -75,6 +80,13 @@ def parse_fault(spec: str) -> FaultSpec:
     if not at or not when:
         raise FaultSpecError(f"bad fault '{spec}': no '@TIME' (expected {FAULT_SPEC_HELP})")
     start_text, dots, end_text = when.partition("..")
+    after_active = start_text.startswith(AFTER_ACTIVE)
+    if dots and end_text and end_text.startswith(AFTER_ACTIVE) != after_active:
+        raise FaultSpecError(f"bad fault '{spec}': the start and the end must both be rig times or both "
+                             f"{AFTER_ACTIVE}T (from the valve's first ACTIVE)")
+    start_text, end_text = start_text.removeprefix(AFTER_ACTIVE), end_text.removeprefix(AFTER_ACTIVE)
+    if after_active and not start_text:
+        raise FaultSpecError(f"bad fault '{spec}': {AFTER_ACTIVE} needs a time in seconds")
     at_s = _spec_seconds(spec, start_text)
     until_s = _spec_seconds(spec, end_text) if dots else None
     if until_s is not None and until_s <= at_s:
@@ -82,6 +94,14 @@ def parse_fault(spec: str) -> FaultSpec:
     kind, _, arg = head.partition(":")
     if kind not in FAULT_KINDS:
         raise FaultSpecError(f"bad fault '{spec}': unknown kind '{kind}' (expected {FAULT_SPEC_HELP})")
+    if after_active and kind == "power-on":
+        raise FaultSpecError(f"bad fault '{spec}': power-on comes before the valve can be ACTIVE; give a rig time")
+    fault = _parse_kind(spec, kind, arg, at_s, until_s)
+    return replace(fault, after_active=True) if after_active else fault
+
+
+def _parse_kind(spec: str, kind: str, arg: str, at_s: float, until_s: Optional[float]) -> FaultSpec:
+    """The FaultSpec of `kind` with its argument (the part between ':' and '@'), at rig times at_s … until_s."""
     windowed = kind in ("drop-heartbeat", "freeze", "implausible", "valve-not-ready", "valve-ignores-rpdo", "identity",
                         "sdo-abort")
     if until_s is not None and not windowed:
@@ -163,6 +183,8 @@ class FaultSchedule:
         self._refused: dict[tuple[str, int], list[_Window]] = {}
         self._events: dict[int, list] = {}
         self._power_on: dict[str, int] = {}
+        self.waiting: list[FaultSpec] = []  # timed from the run (AFTER_ACTIVE), the valve not yet ACTIVE
+        self.run_sync: Optional[int] = None  # the SYNC after the one whose status first said ACTIVE
         self.booted = False  # set by the rig once its devices are up: power-on is then too late
 
     # -- what the rig asks at SYNC k ------------------------------------------------
@@ -315,9 +337,30 @@ class FaultSchedule:
             raise RigError(f"an EMCY error code is 16 bits, got {code}")
         self._events.setdefault(self._sync_at(at_s), []).append(("emcy", device, int(code)))
 
+    def valve_active(self, k: int) -> None:
+        """The valve's status says ACTIVE at SYNC k: the first time, the faults timed from the run (k + 1 on) are
+        scheduled."""
+        if self.run_sync is not None:
+            return
+        self.run_sync = k + 1
+        waiting, self.waiting = self.waiting, []
+        for f in waiting:
+            self.add(f)
+
     def add(self, fault: str | FaultSpec) -> None:
-        """Schedules a fault given as a spec string (parse_fault) or a FaultSpec."""
+        """Schedules a fault given as a spec string (parse_fault) or a FaultSpec; one timed from the valve's
+        first ACTIVE waits for it (valve_active)."""
         f = parse_fault(fault) if isinstance(fault, str) else fault
+        if f.after_active:
+            if f.kind == "power-on":
+                raise RigError("power-on comes before the valve can be ACTIVE; give a rig time")
+            if self.run_sync is None:
+                # checked now, in the times as given, on a schedule of its own: refused at once, not mid-run
+                FaultSchedule(self.can_map, self.period_s).add(replace(f, after_active=False))
+                self.waiting.append(f)
+                return
+            t0 = self.run_sync * self.period_s
+            f = replace(f, after_active=False, at_s=f.at_s + t0, until_s=None if f.until_s is None else f.until_s + t0)
         if f.kind == "drop-heartbeat":
             self.drop_heartbeat(f.device, f.at_s, until_s=f.until_s)
         elif f.kind == "freeze":

@@ -27,7 +27,8 @@ master and SYNC producer; the rig runs in lock-step with its SYNCs:
   ``plant.step(state, u, t, sync_period_s, plant_substeps)``.
 
 Nothing depends on wall time: the same frames give the same rehearsal on any
-machine. Faults are scheduled at rig times (``rig.faults``, a FaultSchedule:
+machine. Faults are scheduled at rig times or from the run's first SYNC, the one after the valve's first
+ACTIVE status (``active+T``; those still waiting are ``rig.faults.waiting``) (``rig.faults``, a FaultSchedule:
 ``drop_heartbeat``, ``freeze``, ``garbage``, ``valve_fault``, ``implausible``,
 ``valve_not_ready``, ``valve_ignores_rpdo``, ``error_frame``; or ``rig.add_fault``
 with the CLI's spec strings), and ``rig.record`` keeps what the rig saw and did,
@@ -507,6 +508,8 @@ class SimulatedRig:
         self._dsm.not_ready = self.faults.valve_not_ready_at(k)
         was_fault = self._dsm.state.is_fault
         self._dsm.evaluate(node.read(*VALVE_CONTROL_WORD))
+        if self._dsm.state is ValveState.ACTIVE:
+            self.faults.valve_active(k)  # the first time: the faults timed from the run begin with SYNC k + 1
         for event in self.faults.events(k):
             if event[0] == "valve-fault":
                 self._dsm.fault()

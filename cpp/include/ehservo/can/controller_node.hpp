@@ -588,6 +588,7 @@ class ControllerNode {
     phase_ = NodePhase::kRunning;
     run_started_ = t;
     running_since_sync_ = counters_.syncs;
+    valve_was_active_ = false;
     controller_.reset();
     approach_.start(y_.position_m - evaluate(trajectory_, 0).x, map_.approach);
     return run_step(t);
@@ -616,12 +617,19 @@ class ControllerNode {
     if (b.fault >= 0) latch(b.fault, SafetyEnvelope::detail(b.value));
   }
 
-  // Running, the valve must report ACTIVE; but the status answering the
-  // first running SYNC may predate the first ACTIVE command, so HOLD, the
-  // walk's last state, is its answer there.
+  // Running, the valve must report ACTIVE; but a status may predate the
+  // first ACTIVE command: that answering the first running SYNC does, and a
+  // device may answer late by as many SYNCs as its data may be old
+  // (stale_sync_periods). So HOLD, the walk's last state, passes that long,
+  // and only until the valve has once reported ACTIVE.
   void check_running_valve() noexcept {
-    if (valve_ == cia408::ValveState::kActive) return;
-    if (valve_ == cia408::ValveState::kHold && counters_.syncs <= running_since_sync_ + 1) return;
+    if (valve_ == cia408::ValveState::kActive) {
+      valve_was_active_ = true;
+      return;
+    }
+    const auto late = static_cast<std::uint64_t>(map_.bus.stale_sync_periods);
+    if (valve_ == cia408::ValveState::kHold && !valve_was_active_ && counters_.syncs <= running_since_sync_ + late)
+      return;
     latch(cia408::is_fault(valve_) ? kFaultValveReported : kFaultValveNotActive);
   }
 
@@ -744,6 +752,7 @@ class ControllerNode {
   Scalar enable_started_ = kNever;  // every device first configured: running within enable_timeout_s
   Scalar run_started_ = 0;
   std::uint64_t running_since_sync_ = 0;  // the SYNC of the first running tick
+  bool valve_was_active_ = false;         // the valve has reported ACTIVE since the node began running
   Scalar last_heartbeat_sent_ = 0;
   Scalar setpoint_ = 0;           // the spool setpoint of the last valve RPDO, in units of u
   Scalar u_sent_ = 0;             // the u of the last valve RPDO (0 unless ACTIVE): the envelope's rate from it

@@ -7,6 +7,7 @@
 #include <linux/can/error.h>
 #include <linux/can/raw.h>
 #include <net/if.h>
+#include <net/if_arp.h>
 #include <poll.h>
 #include <sys/ioctl.h>
 #include <sys/socket.h>
@@ -20,6 +21,61 @@
 #include "ehservo/can/can_transport.hpp"
 
 namespace ehservo {
+
+// A network interface as the kernel sees it now, by name: asked on a local
+// socket, so it answers on a kernel without CAN support too (and in a
+// unit whose address families are AF_UNIX and AF_CAN only).
+struct LinkState {
+  enum class Kind { kAbsent, kNotCan, kDown, kUp, kInvalid, kUnknown };
+  Kind kind = Kind::kUnknown;
+  std::string detail;  // what is wrong, for a message naming the link
+};
+
+inline LinkState link_state(const std::string& iface) {
+  using Kind = LinkState::Kind;
+  if (iface.empty() || iface.size() >= IFNAMSIZ) return {Kind::kInvalid, "not a valid interface name"};
+  const int fd = ::socket(AF_UNIX, SOCK_DGRAM | SOCK_CLOEXEC, 0);
+  if (fd < 0) return {Kind::kUnknown, "socket(AF_UNIX): " + std::string(std::strerror(errno))};
+  ifreq ifr{};
+  std::strncpy(ifr.ifr_name, iface.c_str(), IFNAMSIZ - 1);
+  LinkState out;
+  if (::ioctl(fd, SIOCGIFHWADDR, &ifr) < 0)
+    out = errno == ENODEV ? LinkState{Kind::kAbsent, "absent"}
+                          : LinkState{Kind::kUnknown, "SIOCGIFHWADDR: " + std::string(std::strerror(errno))};
+  else if (ifr.ifr_hwaddr.sa_family != ARPHRD_CAN)
+    out = {Kind::kNotCan, "not a CAN interface (hardware type " + std::to_string(ifr.ifr_hwaddr.sa_family) + ")"};
+  else if (::ioctl(fd, SIOCGIFFLAGS, &ifr) < 0)
+    out = {Kind::kUnknown, "SIOCGIFFLAGS: " + std::string(std::strerror(errno))};
+  else
+    out = (ifr.ifr_flags & IFF_UP) ? LinkState{Kind::kUp, "up"} : LinkState{Kind::kDown, "down"};
+  ::close(fd);
+  return out;
+}
+
+inline std::string no_can_socket(int err) {
+  return "socket(PF_CAN, SOCK_RAW, CAN_RAW): " + std::string(std::strerror(err)) + " (does this kernel have CAN support?)";
+}
+
+// Empty if this kernel makes CAN_RAW sockets, else why not.
+inline std::string can_support() {
+  const int fd = ::socket(PF_CAN, SOCK_RAW | SOCK_CLOEXEC, CAN_RAW);
+  if (fd < 0) return no_can_socket(errno);
+  ::close(fd);
+  return {};
+}
+
+// What stands in the way of a link that is not up, for the message naming it;
+// an absent one on a kernel without CAN says that too.
+inline std::string link_problem(const std::string& iface, const LinkState& s) {
+  if (s.kind == LinkState::Kind::kDown)
+    return "the link is down: bring it up at the rig's bitrate first (ip link set " + iface +
+           " up type can bitrate <bus.bitrate_bit_s>)";
+  if (s.kind == LinkState::Kind::kAbsent) {
+    const std::string why = can_support();
+    if (!why.empty()) return s.detail + "; " + why;
+  }
+  return s.detail;
+}
 
 class SocketCanTransport final : public CanTransport {
  public:
@@ -35,20 +91,15 @@ class SocketCanTransport final : public CanTransport {
   // string on success, else what failed.
   std::string open(const std::string& iface, const std::vector<std::uint32_t>& ids) {
     fd_ = ::socket(PF_CAN, SOCK_RAW, CAN_RAW);
-    if (fd_ < 0) return "socket(PF_CAN, SOCK_RAW, CAN_RAW): " + std::string(std::strerror(errno)) +
-                        " (does this kernel have CAN support?)";
+    if (fd_ < 0) return no_can_socket(errno);
     if (iface.size() >= IFNAMSIZ) return "interface name too long: " + iface;
     ifreq ifr{};
     std::strncpy(ifr.ifr_name, iface.c_str(), IFNAMSIZ - 1);
     if (::ioctl(fd_, SIOCGIFINDEX, &ifr) < 0) return "no CAN interface '" + iface + "': " + std::strerror(errno);
     // A link that is down accepts the bind and then refuses every frame:
     // say so now, not as a transport fault in the first period.
-    ifreq flags{};
-    std::strncpy(flags.ifr_name, iface.c_str(), IFNAMSIZ - 1);
-    if (::ioctl(fd_, SIOCGIFFLAGS, &flags) < 0) return "SIOCGIFFLAGS: " + std::string(std::strerror(errno));
-    if (!(flags.ifr_flags & IFF_UP))
-      return "the link is down: bring it up at the rig's bitrate first (ip link set " + iface +
-             " up type can bitrate <bus.bitrate_bit_s>)";
+    const LinkState link = link_state(iface);
+    if (link.kind != LinkState::Kind::kUp) return link_problem(iface, link);
     std::vector<can_filter> filters;
     for (std::uint32_t id : ids) filters.push_back({id, CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG});
     if (::setsockopt(fd_, SOL_CAN_RAW, CAN_RAW_FILTER, filters.data(),
