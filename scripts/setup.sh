@@ -54,8 +54,10 @@ if [ ! -f "$stamp" ] || [ -n "$(find CMakeLists.txt pyproject.toml apps cmake cp
   mkdir -p build
   # Built without build isolation, from pyproject's own build requirements installed here: an isolated build
   # finds pybind11 in a new temporary directory each time, and so recompiles every object of build/<tag>/.
+  # A setuptools that builds wheels itself (>= 70.1): the sdists among the dependencies (rtamt's
+  # antlr4-python3-runtime) are built without isolation too, and the venv's own 65 has no bdist_wheel.
   # shellcheck disable=SC2046
-  .venv/bin/python -m pip install -q --disable-pip-version-check $(.venv/bin/python -c \
+  .venv/bin/python -m pip install -q --disable-pip-version-check "setuptools>=70.1" $(.venv/bin/python -c \
     'import tomllib; print(" ".join(tomllib.load(open("pyproject.toml", "rb"))["build-system"]["requires"]))')
   # The wheel, build/wheel/: what a user installs, and what the example suite's own venv holds
   # (scripts/acceptance.sh).

@@ -349,6 +349,42 @@ def test_nmt_boot_heartbeats_and_lock_step(rig_config):
         bus.shutdown()
 
 
+def test_a_late_sync_is_taken_but_only_the_newest_answered(rig_config):
+    """A rig that fell behind (two SYNCs waiting) steps its plant for both, answers only the newer with its
+    TPDOs, and sends a heartbeat due at the late one with that answer: a stale TPDO would look fresh."""
+    channel = "rig-late-sync-test"
+    master, bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    try:
+        with rig.SimulatedRig(rig_config, bus) as sim:
+            drain(master)
+            configure_by_hand(master, sim, rig_config.can_map())
+            master.send(can.Message(arbitration_id=0x000, data=[0x01, 0x00], is_extended_id=False))
+            sim.poll(0)
+            drain(master)
+            for _ in range(49):  # the 50th SYNC after NMT start is due a heartbeat of every device
+                master.send(sync)
+                sim.poll(0)
+                assert sorted(m.arbitration_id for m in drain(master)) == [0x190, 0x1A0, 0x1A1, 0x1A2]
+            before = sim.syncs
+            master.send(sync)
+            master.send(sync)
+            assert sim.poll(0) == 2
+            answer = sorted(m.arbitration_id for m in drain(master))
+            assert answer == [0x190, 0x1A0, 0x1A1, 0x1A2, 0x710, 0x720, 0x721, 0x722]
+            assert sim.syncs == before + 2 and sim.record.late_syncs == 1
+            newer_t = (before + 1) * sim.period_s  # the heartbeats went out at the newer SYNC, not the late one
+            assert all(sim.record.heartbeats[d][-1][0] == pytest.approx(newer_t) for d in rig.DEVICES)
+            assert len(sim.record.states) == before + 2  # the plant advanced for the late SYNC too
+            master.send(sync)
+            sim.poll(0)
+            assert sorted(m.arbitration_id for m in drain(master)) == [0x190, 0x1A0, 0x1A1, 0x1A2]
+            assert sim.record.late_syncs == 1
+    finally:
+        master.shutdown()
+        bus.shutdown()
+
+
 def sdo_write(master, sim, node, index, sub, value, size):
     """An expedited SDO download, as any master sends it; the device must confirm it."""
     command = 0x23 | (4 - size) << 2

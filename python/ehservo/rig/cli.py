@@ -55,7 +55,8 @@ def run_cli(*, config: str, channel: Optional[str] = None, interface: str = "soc
             out.write(f"ehservo rig: {why} at rig time {rig.t_s:g} s after {rig.syncs} SYNCs; valve "
                       f"{rig.record.valve_state}, last control word "
                       f"{'none' if cw is None else f'0x{cw:04X}'}; {rig.record.frames_received} frames in, "
-                      f"{rig.record.frames_sent} out{f'; log {log}' if log else ''}\n")
+                      f"{rig.record.frames_sent} out, {rig.record.late_syncs} late SYNC(s) not answered"
+                      f"{f'; log {log}' if log else ''}\n")
             if rig.faults.waiting:
                 out.write(f"ehservo rig: {len(rig.faults.waiting)} fault(s) timed from the run never began: the valve "
                           f"never reported ACTIVE\n")

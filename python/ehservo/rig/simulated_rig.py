@@ -25,6 +25,12 @@ master and SYNC producer; the rig runs in lock-step with its SYNCs:
   scale) for integers, float32 for real32) and sends its TPDO1 from those
   entries. Then the plant advances one period with u held:
   ``plant.step(state, u, t, sync_period_s, plant_substeps)``.
+* A late SYNC: one with a newer SYNC already waiting on the bus (a rig that fell
+  behind the master, as in an emulated VM) is taken as above but answered with
+  no TPDO and no heartbeat (a due heartbeat goes out at the next SYNC
+  answered): a real device answers each SYNC as it comes, never one that is
+  already over, and a late answer would look fresh to a master that dates a
+  TPDO by the SYNC it follows. They are counted (``record.late_syncs``).
 
 Nothing depends on wall time: the same frames give the same rehearsal on any
 machine. Faults are scheduled at rig times or from the run's first SYNC, the one after the valve's first
@@ -40,6 +46,7 @@ position itself (the rig scenario has no noise).
 
 from __future__ import annotations
 
+import collections
 import functools
 import threading
 import time
@@ -109,6 +116,7 @@ class RigRecord:
     error_frames: list = field(default_factory=list)  # (t_s, error class) injected
     frames_received: int = 0
     frames_sent: int = 0
+    late_syncs: int = 0  # SYNCs taken with a newer one already waiting: no TPDO, no heartbeat (module docstring)
 
 
 # -- the rig -------------------------------------------------------------------------
@@ -165,6 +173,7 @@ class SimulatedRig:
         self.full_scale = float(self.can_map["valve"]["full_scale_command"])
         self.record = RigRecord()
         self._syncs = 0
+        self._pending: collections.deque[can.Message] = collections.deque()  # received, not yet dispatched
         self._stop = threading.Event()
         self._log = None
         self._lock = threading.RLock()  # frames and the consumer's clock, one at a time
@@ -279,14 +288,24 @@ class SimulatedRig:
 
     def _poll(self, timeout: Optional[float], until_sync: Optional[int]) -> int:
         processed = 0
-        msg = self.bus.recv(timeout)
+        msg = self._next(timeout)
         while msg is not None:
             self._receive(msg)
             processed += 1
             if self._stop.is_set() or (until_sync is not None and self._syncs >= until_sync):
                 break
-            msg = self.bus.recv(0.0)
+            msg = self._next(0.0)
         return processed
+
+    def _next(self, timeout: Optional[float]) -> Optional[can.Message]:
+        return self._pending.popleft() if self._pending else self.bus.recv(timeout)
+
+    def _newer_sync_waiting(self) -> bool:
+        """Takes every frame waiting on the bus into the pending queue; True if a SYNC is among them."""
+        while (msg := self.bus.recv(0.0)) is not None:
+            self._pending.append(msg)
+        return any(m.arbitration_id == SYNC_COB_ID and not (m.is_error_frame or m.is_remote_frame or m.is_extended_id)
+                   and m.dlc in self._consumed[SYNC_COB_ID] for m in self._pending)
 
     def _receive(self, msg: can.Message) -> None:
         with self._lock:
@@ -566,19 +585,21 @@ class SimulatedRig:
         x, v, p1, p2 = (float(s) for s in self.state[:4])
         signals = {"position_sensor": {"position": x, "velocity": v},
                    "pressure_p1": {"pressure": p1}, "pressure_p2": {"pressure": p2}}
+        late = self._newer_sync_waiting()
+        self.record.late_syncs += late
         for dev in self.devices.values():
             if not dev.powered:
                 continue
             if dev.name != "valve":
                 self._sample(dev, k, signals[dev.name])
-            if dev.operational:
+            if dev.operational and not late:
                 self._transmit_tpdo(dev, k)
         for dev in self.devices.values():
             if not dev.powered:
                 continue
             every = self._heartbeat_syncs(dev)
             dev.syncs_since_heartbeat += 1
-            if every and dev.syncs_since_heartbeat >= every:
+            if every and dev.syncs_since_heartbeat >= every and not late:
                 self._heartbeat(dev)
         for event in self.faults.events(k):
             if event[0] == "garbage":
