@@ -13,6 +13,7 @@ import pytest
 import ehservo
 from ehservo import cli
 from ehservo.robustness import tuning
+from ehservo.scenarios import config_root
 
 FAST = ["--set", "simulation.duration_s=4.0", "--set", "metrics.window_s=2.0"]
 
@@ -93,7 +94,7 @@ def test_tune_writes_the_tuned_scenario_trials_and_plots(tuned):
     best = min(trials, key=lambda t: float(t["objective_m"]))
     assert doc["controllers"]["C3"]["k1"] == pytest.approx(float(best["k1"]))
     assert doc["controllers"]["C3"]["robust"]["sigma1_m2_s3"] == pytest.approx(float(best["robust.sigma1_m2_s3"]))
-    assert "tuned" in (out / "summary.md").read_text(encoding="utf-8")
+    assert "Objective (the 95th percentile of max |e| over the plants" in (out / "summary.md").read_text(encoding="utf-8")
 
 
 def test_the_tuned_file_round_trips_through_simulate(tuned, tmp_path, capsys):
@@ -106,6 +107,38 @@ def test_the_tuned_file_round_trips_through_simulate(tuned, tmp_path, capsys):
     record = json.loads((tmp_path / "sim" / "case2.json").read_text(encoding="utf-8"))["controllers"]["C3"]
     assert record == {"label": "PPARC", **{k: record[k] for k in record if k != "label"}}
     assert record["max_abs_e"] == ehservo.simulate(config, "C3", trace=False).metrics["max_abs_e"]
+
+
+def test_a_study_starts_from_the_files_own_gains_and_is_the_same_for_a_seed(tmp_path, capsys):
+    """Trial 0 is the file's gains (its objective the printed start value); two studies of one seed agree."""
+    tuned_pid = config_root() / "cases" / "tuned" / "case2_PID_1khz_delay1.toml"
+    trials = []
+    for run in ("a", "b"):
+        assert cli.main(["tune", str(tuned_pid), "--controller", "PID", "--period", "1e-3", "--delay", "1",
+                         "--trials", "3", "--plants", "3", "--seed", "3", "--workers", "1", "--objective", "cvar",
+                         *FAST, "--out", str(tmp_path / run)]) == 0
+        start = float(re.search(r"objective (\S+) with the file's gains", capsys.readouterr().out).group(1))
+        with open(tmp_path / run / "trials.csv", encoding="utf-8") as f:
+            trials.append(list(csv.DictReader(f)))
+    assert trials[0] == trials[1]
+    own = ehservo.load_case(str(tuned_pid)).to_dict()["controllers"]["PID"]
+    first = trials[0][0]
+    assert {k: float(first[k]) for k in ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m")} == {
+        k: pytest.approx(own[k], rel=1e-12) for k in ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m")}
+    assert float(first["objective_m"]) == pytest.approx(start, rel=1e-3)  # printed to 4 digits
+    assert "CVaR of the worst 10% of max |e|" in (tmp_path / "a" / "summary.md").read_text(encoding="utf-8")
+
+
+def test_own_params_outside_the_ranges_are_not_enqueued():
+    spec = ehservo.load_case(2).to_dict()["controllers"]["PID"]
+    space = tuning.search_space(spec, 1e-3)
+    assert tuning.own_params(spec, space, []) == {k: spec[k] for k in ("kp_per_m", "ki_per_m_s", "kd_s_per_m",
+                                                                       "kv_s_per_m")}
+    assert tuning.own_params({**spec, "kp_per_m": 5000.0}, space, []) is None
+    c1 = ehservo.load_case(str(config_root() / "cases" / "tuned" / "case2_C1_1khz_delay1.toml")).to_dict()[
+        "controllers"]["C1"]
+    c1_space = tuning.search_space(c1, 1e-3)
+    assert tuning.own_params(c1, c1_space, ["linear", "barrier"])["error_transformation"] == c1["error_transformation"]
 
 
 def test_a_study_resumes_from_its_storage(tuned, tmp_path, capsys):

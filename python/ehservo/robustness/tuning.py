@@ -31,6 +31,9 @@ Search ranges (log-uniform unless said):
     PID (pid)               kp_per_m in [10, 3000]; ki_per_m_s in [1, 1e5]; kd_s_per_m in [1e-3, 10];
                             kv_s_per_m uniform in [0, 30]
 
+A new study's first trial is the scenario's own gains where they lie inside these ranges (a vector's scale 1), so
+the search starts where the file stands and a retuned file is never worse on the tuning's plants.
+
 A study in SQLite storage resumes where it stopped: the trials it holds count toward --trials. (The
 sampler's random state is not stored, so a resumed study's later suggestions differ from an unbroken one's.)
 """
@@ -38,6 +41,7 @@ sampler's random state is not stored, so a resumed study's later suggestions dif
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -149,6 +153,7 @@ class TuningResult:
     overrides: dict  # the tuned gains (and the loop) as scenario overrides
     best_value: float
     start_value: float  # the objective of the scenario's own gains
+    objective: Objective
     trials: list  # (number, value, params) of every finished trial
     study: object
 
@@ -209,6 +214,10 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
         raise TuningError(f"study '{study.study_name}' in {storage} was tuned on another setup (scenario, "
                           "overrides, period, delay, plants, seeds, --vary, --margin or --max-saturated differ): "
                           "resume it with the same options, or give --study-name a new name")
+    if not study.trials:
+        own = own_params(spec, space, transformations)
+        if own is not None:  # the first trial: the file's own gains, so the search starts where the file stands
+            study.enqueue_trial(own)
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if progress is not None:
         progress.write(f"tuning {controller}: the scenario's own gains first, on {n_plants} plants\n")
@@ -223,7 +232,23 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
     history = [(t.number, t.value, dict(t.params)) for t in study.trials
                if t.state == optuna.trial.TrialState.COMPLETE]
     return TuningResult(controller=controller, overrides=gains_of(best.params), best_value=float(best.value),
-                        start_value=start, trials=history, study=study)
+                        start_value=start, objective=objective, trials=history, study=study)
+
+
+def own_params(spec: dict, space: Sequence[Gain], transformations: Sequence[str]) -> Optional[dict]:
+    """The trial parameters of the controller's own gains (a scaled vector: 1), None if one lies outside its
+    range or its error transformation is not among those searched."""
+    params = {}
+    for g in space:
+        value = 1.0 if g.scales is not None else functools.reduce(lambda d, k: d[k], g.key.split("."), spec)
+        if not g.low <= value <= g.high:
+            return None
+        params[g.key] = float(value)
+    if len(transformations) > 1:
+        if spec.get("error_transformation") not in transformations:
+            return None
+        params["error_transformation"] = spec["error_transformation"]
+    return params
 
 
 def write_trials_csv(path: Path, result: TuningResult) -> None:
@@ -269,8 +294,8 @@ def summary_markdown(title: str, setup: Sequence[str], result: TuningResult) -> 
     lines = [f"# {title}", "", *[f"- {s}" for s in setup], "",
              *([f"**No trial beat the scenario's own gains** ({result.start_value:.4g}): the tuned file holds the "
                 "best trial's, which are no better; keep the file's.", ""] if worse else []),
-             f"Objective (95th percentile of max |e| over the plants, a bad run counting {PENALTY_M} m, plus "
-             f"{PENALTY_M} m × the share of bad runs): the scenario's own gains {result.start_value:.4g}, tuned "
+             f"Objective (the {result.objective.describe()} over the plants, a bad run counting {PENALTY_M} m, "
+             f"plus {PENALTY_M} m × the share of bad runs): the scenario's own gains {result.start_value:.4g}, tuned "
              f"{result.best_value:.4g} after {len(result.trials)} trials.", "", "| gain | tuned |", "|---|---:|"]
     for key, value in result.overrides.items():
         shown = ", ".join(f"{v:.4g}" for v in value) if isinstance(value, list) else f"{value:.4g}"
