@@ -1,6 +1,7 @@
 """The ehservo command line: reproduce's outputs, simulate --set, and bad input."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -280,15 +281,22 @@ def test_reproduce_names_the_scenario_file_of_the_checkout_it_ran(case2_run):
 
 @pytest.fixture
 def edited_case3():
-    """The checkout's case3.toml with its duration edited, put back however the test ends."""
+    """The checkout's case3.toml with its duration edited, put back however the test ends. Each version is
+    written beside it and renamed over it, so no reader ever sees half a file."""
     path = CHECKOUT / "firmware_config" / "cases" / "case3.toml"
     original = path.read_bytes()
     assert b"\nduration_s = 10.0 " in original
+
+    def put(data: bytes) -> None:
+        partial = path.with_name(".case3.toml.partial")
+        partial.write_bytes(data)
+        os.replace(partial, path)
+
     try:
-        path.write_bytes(original.replace(b"\nduration_s = 10.0 ", b"\nduration_s = 7.25 ", 1))
+        put(original.replace(b"\nduration_s = 10.0 ", b"\nduration_s = 7.25 ", 1))
         yield path
     finally:
-        path.write_bytes(original)
+        put(original)
 
 
 def test_an_edited_scenario_of_the_checkout_is_what_a_case_number_runs(edited_case3):

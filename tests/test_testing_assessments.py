@@ -3,6 +3,7 @@ should, with its margin (the STL robustness, checked against rtamt's) and its fi
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import numpy as np
@@ -118,9 +119,14 @@ def test_the_assert_forms_raise_on_fail_and_on_untested():
 
 
 def _rtamt():
-    with warnings.catch_warnings():  # its antlr4 runtime 4.7 imports typing.io
+    # rtamt is in the test extra: missing, it fails. Only where its antlr4 runtime 4.7 cannot import (typing.io,
+    # removed in Python 3.13) is the cross-check skipped, saying so.
+    if sys.version_info >= (3, 13):
+        pytest.skip("rtamt 0.4.10's antlr4-python3-runtime 4.7 imports typing.io, removed in Python 3.13")
+    with warnings.catch_warnings():  # typing.io is deprecated before it is removed
         warnings.simplefilter("ignore", DeprecationWarning)
-        return pytest.importorskip("rtamt")
+        import rtamt
+    return rtamt
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -249,3 +255,50 @@ def test_comparisons_that_cannot_mean_what_they_say_are_refused_by_name():
         always(run, "x", "=<", 1.0, during=(5.0, 6.0))  # refused even where nothing would be judged
     with pytest.raises(ValueError, match="'=<' is not one of"):
         settles(run, "x", "=<", 1.0, within=5.0)
+
+
+def test_a_run_that_stopped_short_of_its_planned_end_passes_nothing():
+    """A simulation that diverged at 1 s of a planned 2 s: what it saw can fail, but nothing passes."""
+    short = run_of(x=np.full(len(T), 0.5))
+    short.planned_end_s = 2.0
+    v = always(short, "x", "<", 1.0)
+    assert v.outcome is Outcome.UNTESTED and "not all of the window [0, 2] s" in v.reason
+    assert always(short, "x", ">", 1.0).outcome is Outcome.FAIL  # what it saw fails
+    assert settles(short, "x", "<", 1.0, within=0.1).outcome is Outcome.UNTESTED
+    whole = run_of(x=np.full(len(T), 0.5))
+    whole.planned_end_s = 1.0  # ran to its end: judged as usual
+    assert always(whole, "x", "<", 1.0).outcome is Outcome.PASS
+    assert settles(whole, "x", "<", 1.0, within=0.1).outcome is Outcome.PASS
+
+
+def test_settling_counts_its_time_from_after():
+    early = run_of(x=0.5 + bump(0.45, 0.46, 1.0))  # out of the band at 0.45 s: before 0.3 + 0.2, after 0.2
+    assert settles(early, "x", "<", 1.0, within=0.2, after=0.3).outcome is Outcome.PASS
+    late = run_of(x=0.5 + bump(0.55, 0.56, 1.0))
+    v = settles(late, "x", "<", 1.0, within=0.2, after=0.3)
+    assert v.outcome is Outcome.FAIL and v.interval == pytest.approx((0.55, 0.56))
+    assert v.extra["settled_at"] == pytest.approx(0.57)
+
+
+def test_the_failure_figure_draws_the_bound_and_shades_the_first_failing_interval():
+    from matplotlib.patches import Polygon, Rectangle
+
+    from ehservo.testing.artifacts import verdict_figure
+
+    def drawn(fig):
+        ax = fig.axes[-1]
+        levels = [float(line.get_ydata()[0]) for line in ax.get_lines()
+                  if len(set(np.asarray(line.get_ydata(), float))) == 1 and line.get_linestyle() == "--"]
+        spans = [p.get_path().get_extents().transformed(p.get_patch_transform()).intervalx if isinstance(p, Rectangle)
+                 else (p.get_xy()[:, 0].min(), p.get_xy()[:, 0].max()) for p in ax.patches
+                 if isinstance(p, (Polygon, Rectangle))]
+        return levels, spans
+
+    run = run_of(x=0.5 + bump(0.3, 0.35, 1.0))
+    levels, spans = drawn(verdict_figure(run, always(run, "x", "<", 1.0)))
+    assert levels == [1.0] and spans == [pytest.approx((0.3, 0.35))]
+
+    states = run_of(valve=np.full(len(T), "ACTIVE"))  # never DISABLED: the bound's level is drawn all the same
+    v = eventually(states, "valve", "==", "DISABLED")
+    levels, spans = drawn(verdict_figure(states, v))
+    assert levels == [1.0] and spans == [pytest.approx(v.interval)]  # ACTIVE at 0, DISABLED at 1

@@ -52,6 +52,8 @@ def test_outcomes_margins_intervals_and_artifacts_of_failing_tests_only(pytester
         "*CheckFailed: FAIL: always faults == 0 during [[]0, 0.599[]] s; first failing interval [[]0.4*, 0.599[]] s*",
     ])
     assert "ehservo artifacts" in out and str(artifacts) in out
+    summary = out.split("ehservo artifacts of the failing tests", 1)[1]  # also where --tb=no would leave them
+    assert summary.count(str(artifacts)) == 3 and "test_too_tight" in summary
     folders = sorted(p.name for p in artifacts.iterdir())
     assert folders == ["test_user.py_test_a_fault_on_the_rig", "test_user.py_test_never_triggered",
                        "test_user.py_test_too_tight"]  # nothing for the test that passed
@@ -67,7 +69,9 @@ def test_outcomes_margins_intervals_and_artifacts_of_failing_tests_only(pytester
     rig = artifacts / "test_user.py_test_a_fault_on_the_rig"
     run_dir = next(p for p in rig.iterdir() if p.is_dir())
     assert (run_dir / "bus.asc").stat().st_size > 1000
-    assert "position_sensor" in (run_dir / "scenario.toml").read_text()
+    assert "position_sensor" in (run_dir / "rig.toml").read_text()
+    assert ehservo.load_case(run_dir / "scenario.toml").name == ehservo._core.load_rig(str(
+        config_root() / "rig" / "rig.toml")).scenario.name  # the rig's scenario as run loads again
     assert sorted(p.name for p in rig.glob("*.png")) == ["check1_faults.png"]  # the response passed
 
     props = {p.get("name"): p.get("value") for p in ET.parse(junit).getroot().iter("property")}
@@ -123,8 +127,11 @@ def test_baselines_missing_written_within_and_beyond_their_tolerance(pytester):
 
     trace = pytester.path / "baselines" / "test_base" / "test_trace.case1_C1.trace.parquet"
     table = pq.read_table(trace).to_pydict()
-    table["u"][37] += 1e-3
     import pyarrow as pa
+    table["u"] = [u * (1 + 1e-8) for u in table["u"]]  # every sample, inside rtol 1e-6
+    pq.write_table(pa.table(table), trace)
+    pytester.runpytest("-k", "trace").assert_outcomes(passed=1)
+    table["u"][37] += 1e-3
     pq.write_table(pa.table(table), trace)
     result = pytester.runpytest("-k", "trace")
     result.assert_outcomes(failed=1)
@@ -171,11 +178,14 @@ def test_over_the_bus(ehservo_vcan):
 
 
 def test_the_vcan_fixture_skips_with_its_reason_and_the_option_makes_that_a_failure(pytester):
-    # Where the VM cannot run (here: its preparation made to fail, as on a machine without qemu or the kernel
-    # package) the test is skipped saying why; --ehservo-require-vcan turns that into a failure.
-    # Patched for the inner session only (pytester runs it in this process): undone when it ends.
-    pytester.makeconftest("""
+    # Where the VM cannot run (here: no kernel prepared in the cache, the real not_ready() asked) the test is
+    # skipped saying why; --ehservo-require-vcan turns that into a failure. Whatever would install, fetch or
+    # boot fails the inner session. Patched for it only (pytester runs it in this process): undone when it ends.
+    empty_cache = pytester.path / "empty-cache"
+    empty_cache.mkdir()
+    pytester.makeconftest(f"""
 import pytest
+from pathlib import Path
 from ehservo import vcan_vm
 
 def _must_not_run(*args, **kwargs):
@@ -184,7 +194,7 @@ def _must_not_run(*args, **kwargs):
 @pytest.fixture(scope="session", autouse=True)
 def _no_vm_here():
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(vcan_vm, "not_ready", lambda *a, **k: "qemu-system-x86_64 is not installed")
+        mp.setattr(vcan_vm, "default_cache_dir", lambda: Path({str(empty_cache)!r}))
         mp.setattr(vcan_vm, "host_has_vcan", lambda *a, **k: False)
         for name in ("prepare", "ensure_host_tools", "run_with_vcan"):
             mp.setattr(vcan_vm, name, _must_not_run)
@@ -193,10 +203,11 @@ def _no_vm_here():
     pytester.makepyfile(test_vcan=VCAN_SUITE)
     result = pytester.runpytest("-rs")
     result.assert_outcomes(skipped=1)
-    result.stdout.fnmatch_lines(["*SKIPPED*the vcan VM cannot run here: qemu-system-x86_64 is not installed*"])
+    result.stdout.fnmatch_lines(["*SKIPPED*the vcan VM cannot run here: the vcan VM is not prepared (missing: *a "
+                                 "prepared kernel)*--prepare*"])
     result = pytester.runpytest("--ehservo-require-vcan")
     result.assert_outcomes(errors=1)  # the fixture's setup fails: the run as a whole fails
-    result.stdout.fnmatch_lines(["*--ehservo-require-vcan: the vcan VM cannot run here: qemu-system-x86_64*"])
+    result.stdout.fnmatch_lines(["*--ehservo-require-vcan: the vcan VM cannot run here: the vcan VM is not prepared*"])
     result = pytester.runpytest("-m", "not ehservo_vcan")
     result.assert_outcomes(deselected=1)
     # Using the fixture marks the test, written or not.
@@ -206,7 +217,7 @@ def test_unmarked(ehservo_vcan):
 """)
     pytester.runpytest("-m", "not ehservo_vcan").assert_outcomes(deselected=1)
     from ehservo import vcan_vm
-    assert vcan_vm.prepare.__name__ == "prepare" and vcan_vm.not_ready.__name__ == "not_ready"  # restored
+    assert vcan_vm.prepare.__name__ == "prepare" and vcan_vm.default_cache_dir.__name__ == "default_cache_dir"
 
 
 def test_two_runs_of_one_test_keep_a_baseline_each(pytester):

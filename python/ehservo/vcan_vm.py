@@ -419,7 +419,7 @@ def not_ready(cache: Path | None = None) -> str | None:
                if not ok]
     if not missing:
         return None
-    return (f"the vcan VM is not prepared (no {', no '.join(missing)}): `python -m ehservo.vcan_vm --prepare` "
+    return (f"the vcan VM is not prepared (missing: {', '.join(missing)}): `python -m ehservo.vcan_vm --prepare` "
             "installs qemu and busybox with apt-get and fetches Debian's kernel, once")
 
 

@@ -4,7 +4,7 @@
     check<j>_<signal>.png          each assessment that did not pass: the checked signal, its bound, the window,
                                    the failing interval shaded and the worst sample marked
     run<i>_<label>/trace.parquet   each run's signals (t first)
-    run<i>_<label>/scenario.toml   the scenario as run (a rig run: the rig file and its scenario)
+    run<i>_<label>/scenario.toml   the scenario as run (a rig run: the rig's scenario; rig.toml the rig file)
     run<i>_<label>/metrics.json    its metrics
     run<i>_<label>/bus.asc         a rig run's CAN log; a vcan run also keeps ehservo-rt's telemetry.csv
     run<i>_<label>.png             each run's |e| (and ρ), when the test failed with no assessment to draw
@@ -56,21 +56,29 @@ def _figure(**kwargs):
     return fig
 
 
-def _plot_verdict(path: Path, run: ClosedLoopRun, v: Verdict) -> Path:
+def verdict_figure(run: ClosedLoopRun, v: Verdict):
+    """The figure of one check: the signal, its bound (a number, another signal or a state), the window's
+    edges, the first failing interval shaded, the worst sample marked; a response's trigger above."""
     trigger = v.extra.get("trigger")
     fig = _figure(figsize=(9, 5.5 if trigger else 3.6))
     axes = fig.subplots(2 if trigger else 1, 1, sharex=True, squeeze=False)
     ax = axes[-1][0]
     t, x = run.signal(v.signal)
     numeric = x.dtype.kind in "fiub"
-    ax.plot(t, x if numeric else np.unique(x, return_inverse=True)[1], lw=0.9, label=v.signal)
-    if not numeric:
-        names = np.unique(x)
+    bound_is_signal = isinstance(v.bound, str) and v.bound in run.signal_names()
+    if numeric:
+        ax.plot(t, x, lw=0.9, label=v.signal)
+    else:  # states by name, one level each; the bound's state among them even where the run never had it
+        names = np.unique(np.concatenate([x, [v.bound] if isinstance(v.bound, str) and not bound_is_signal else []]))
+        ax.plot(t, np.searchsorted(names, x), lw=0.9, label=v.signal)
         ax.set_yticks(range(len(names)), names)
-    if isinstance(v.bound, str) and v.bound in run.signal_names():
+    if bound_is_signal:
         ax.plot(t, run.signal(v.bound)[1], color="tab:red", lw=0.9, ls="--", label=v.bound)
     elif isinstance(v.bound, (int, float)) and numeric:
         ax.axhline(float(v.bound), color="tab:red", lw=0.9, ls="--", label=f"bound {v.op} {v.bound:.4g}")
+    elif isinstance(v.bound, str) and not numeric:
+        ax.axhline(float(np.searchsorted(names, v.bound)), color="tab:red", lw=0.9, ls="--",
+                   label=f"bound {v.op} {v.bound}")
     if v.during is not None:
         for edge in v.during:
             ax.axvline(edge, color="0.5", lw=0.6, ls=":")
@@ -95,7 +103,11 @@ def _plot_verdict(path: Path, run: ClosedLoopRun, v: Verdict) -> Path:
     ax.legend(loc="best", fontsize=8)
     axes[0][0].set_title(f"{v.outcome.value}: {v.check}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    return fig
+
+
+def _plot_verdict(path: Path, run: ClosedLoopRun, v: Verdict) -> Path:
+    verdict_figure(run, v).savefig(path, dpi=110)
     return path
 
 

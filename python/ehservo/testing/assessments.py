@@ -13,7 +13,7 @@ signals), but it has no UNTESTED (an implication whose trigger never fires is si
 robustness per sample rather than the interval that failed, its discrete-time bounds must be exact multiples
 of the sampling period (a 1 ms window over a float time base is refused), it reads strings and not the valve
 states, and it pins antlr4-python3-runtime to 4.7 in whatever environment installs it, a user's included: a
-runtime that imports typing.io, gone in Python 3.12, so rtamt 0.4.10 does not import there at all.
+runtime that imports typing.io, removed in Python 3.13, so rtamt 0.4.10 does not import there at all.
 """
 
 from __future__ import annotations
@@ -172,14 +172,17 @@ class _Window:
     uncovered: str  # "" if the run covers the window, else which part it does not
 
 
-def _window(t: np.ndarray, during: Optional[Sequence[float]]) -> _Window:
-    """The window `during` (default: the whole run) on the run's samples. The run covers its first sample's
-    time (less half a period) to its last sample's period's end (a 10 s run at 10 kHz ends its last sample at
-    9.9999 s and covers to 10 s). A window reaching past that is not covered: nothing was seen there, so it
-    can fail but not pass."""
+def _window(t: np.ndarray, during: Optional[Sequence[float]], planned_end_s: Optional[float] = None) -> _Window:
+    """The window `during` (default: the whole run, to where it was planned to end) on the run's samples. The
+    run covers its first sample's time (less half a period) to its last sample's period's end (a 10 s run at
+    10 kHz ends its last sample at 9.9999 s and covers to 10 s). A window reaching past that is not covered:
+    nothing was seen there, so it can fail but not pass; so is the whole of a run that stopped short (a
+    simulation that diverged)."""
     start, end = float(t[0]), float(t[-1])
     if during is None:
-        return _Window(np.ones(len(t), dtype=bool), (start, end), "")
+        if planned_end_s is None:
+            return _Window(np.ones(len(t), dtype=bool), (start, end), "")
+        during = (start, float(planned_end_s))
     t0, t1 = float(during[0]), float(during[1])
     if not (math.isfinite(t0) and math.isfinite(t1)):
         raise ValueError(f"during = ({t0}, {t1}): both ends must be finite times in seconds")
@@ -224,7 +227,7 @@ def _judge(run, quantifier: str, signal: str, op: str, bound: Bound, during) -> 
     _check_op(op)
     t, x = _samples(run, signal)
     b = _bound_values(run, signal, x, op, bound)
-    w = _window(t, during)
+    w = _window(t, during, run.planned_end_s)
     judged = w.mask & _finite_check(x, b)
     check = f"{quantifier} {_describe(signal, op, bound)} during [{w.span[0]:.6g}, {w.span[1]:.6g}] s"
     return _Judged(t, x, w, judged, _holds(x, op, b), _robustness(x, op, b),
@@ -304,7 +307,7 @@ def response(run, trigger: tuple[str, str, Bound], then: tuple[str, str, Bound],
     if len(ts) != len(tr) or not np.array_equal(ts, tr):
         raise ValueError(f"{trigger[0]} and {then[0]} are not sampled at the same times")
     t = ts
-    w = _window(t, during)
+    w = _window(t, during, run.planned_end_s)
     tb = _bound_values(run, trigger[0], trig_sig, trigger[1], trigger[2])
     rb = _bound_values(run, then[0], resp_sig, then[1], then[2])
     fired = _holds(trig_sig, trigger[1], tb) & w.mask & _finite_check(trig_sig, tb)
@@ -382,7 +385,8 @@ def settles(run, signal: str, op: str, bound: Bound, within: float, after: float
         raise ValueError(f"within = {within}: must be >= 0 s")
     t, x = _samples(run, signal)
     deadline = after + within
-    end = float(t[-1]) if until is None else float(until)
+    planned = float(t[-1]) if run.planned_end_s is None else float(run.planned_end_s)  # a diverged run's too
+    end = planned if until is None else float(until)
     if until is not None and not end >= deadline:
         raise ValueError(f"until = {end:.6g} s is before after + within = {deadline:.6g} s: nothing to settle in")
     check = (f"settles to {_describe(signal, op, bound)} within {within:.6g} s of {after:.6g} s, until "

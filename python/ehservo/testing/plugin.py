@@ -67,6 +67,7 @@ def pytest_addoption(parser):
 
 _ARTIFACTS = pytest.StashKey[Optional[Path]]()
 _BASELINES_WRITTEN = pytest.StashKey[set]()
+_ARTIFACTS_WRITTEN = pytest.StashKey[list]()  # (test id, what was written or why not), for the terminal summary
 
 
 def pytest_configure(config):
@@ -74,6 +75,7 @@ def pytest_configure(config):
     # resolved once, against where pytest was started: a test that changes directory does not move it
     config.stash[_ARTIFACTS] = (Path(config.invocation_params.dir) / given).resolve() if given else None
     config.stash[_BASELINES_WRITTEN] = set()
+    config.stash[_ARTIFACTS_WRITTEN] = []
     config.addinivalue_line("markers", "ehservo_vcan: runs ehservo-rt and the simulated rig over SocketCAN in the "
                                        "QEMU VM (ehservo_vcan fixture)")
     config.addinivalue_line("markers", "slow: takes long; deselect with -m 'not slow'")
@@ -278,10 +280,22 @@ def pytest_runtest_makereport(item, call):
     try:
         figures = write_artifacts(directory, state.runs, state.verdicts)
     except Exception as exc:  # noqa: BLE001 - the test's own failure stays the report; the rest of the run goes on
-        report.sections.append(("ehservo artifacts", f"could not be written to {directory}: {exc}"))
+        said = f"could not be written to {directory}: {exc}"
+        report.sections.append(("ehservo artifacts", said))
+        item.config.stash[_ARTIFACTS_WRITTEN].append((item.nodeid, said))
         return
     report.sections.append(("ehservo artifacts", f"{directory}"))
+    item.config.stash[_ARTIFACTS_WRITTEN].append((item.nodeid, str(directory)))
     if item.config.pluginmanager.hasplugin("html"):
         from pytest_html import extras
-        report.extras = getattr(report, "extras", []) + [extras.url(str(directory), name="ehservo artifacts")] + [
+        report.extras = getattr(report, "extras", []) + [extras.url(directory.as_uri(), name="ehservo artifacts")] + [
             extras.png(base64.b64encode(f.read_bytes()).decode("ascii"), name=f.name) for f in figures]
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    # Also here, not only in the failure's report sections, which --tb=no and --show-capture=no leave out.
+    written = config.stash.get(_ARTIFACTS_WRITTEN, [])
+    if written:
+        terminalreporter.write_sep("-", "ehservo artifacts of the failing tests")
+        for nodeid, where in written:
+            terminalreporter.write_line(f"{nodeid}: {where}")

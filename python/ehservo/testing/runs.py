@@ -48,11 +48,12 @@ class ClosedLoopRun:
     t: np.ndarray
     channels: dict[str, np.ndarray]
     metrics: dict[str, Any]
-    scenario_text: str  # the scenario (or the rig file and its scenario) as run, TOML
+    scenario_text: str  # the scenario as run, TOML (a rig run: the rig's scenario; the rig file is in files)
     can_log: Optional[Path] = None  # the bus log (.asc) of a rig run
     raw: Any = None  # what the source returned: a SimulationResult, run_in_process's dict, the telemetry path
     files: dict[str, Path] = field(default_factory=dict)  # further files worth keeping with a failure
     states: dict[str, tuple] = field(default_factory=dict)  # a discrete signal's valid values, by signal
+    planned_end_s: Optional[float] = None  # where the run was to end (a simulation: its duration), if known
 
     def signal_names(self) -> list[str]:
         return list(self.channels)
@@ -90,7 +91,7 @@ def from_simulation(config, controller: str, result, label: str = "") -> ClosedL
                          channels=_with_derived(channels), metrics=metrics,
                          scenario_text=toml_document(config.to_dict(), header=f"{config.name}, as run "
                                                      f"(controller {controller}), from {config.source}"),
-                         raw=result)
+                         raw=result, planned_end_s=float(config.duration_s))
 
 
 def _node_metrics(t: np.ndarray, e: np.ndarray, running: np.ndarray, extra: Mapping[str, Any]) -> dict:
@@ -123,15 +124,14 @@ def from_rig(rig_path: Path, result: Mapping[str, Any], log: Optional[Path], sce
                              "counters": dict(result["counters"])})
     return ClosedLoopRun(label=label or f"rig {Path(rig_path).name}", kind="rig", t=t,
                          channels=_with_derived(channels), metrics=metrics, scenario_text=scenario_text,
-                         can_log=log, raw=result, states=dict(NODE_STATES))
+                         can_log=log, raw=result, files={"rig.toml": Path(rig_path)}, states=dict(NODE_STATES))
 
 
 
 
 def rig_scenario_text(rig_path: Path, rig_config) -> str:
-    """A rig file as run: its text, then its scenario with every value written out."""
-    return (f"# {rig_path}, as run\n" + Path(rig_path).read_text(encoding="utf-8") + "\n\n" +
-            toml_document(rig_config.scenario.to_dict(), header="its scenario, every value written out"))
+    """A rig's scenario as run (its overrides applied), every value written out: a file ehservo loads again."""
+    return toml_document(rig_config.scenario.to_dict(), header=f"the scenario of {rig_path}, as run")
 
 
 def _rpdo_safe(control_word: np.ndarray, setpoint: np.ndarray) -> np.ndarray:

@@ -178,6 +178,7 @@ def run(rig, duration_s: float, faults: Sequence[str], out: Path, *, label: str 
                          can_log=out / "bus.asc", rpdo=np.array(rpdo[:rows]) if len(rpdo) >= rows else None)
     run.metrics["controller_exit"] = report["controller_exit"]
     run.files["session.json"] = report_path
+    run.files["rig.toml"] = rig
     return run
 
 
