@@ -8,6 +8,7 @@ the keys it names; bad input is refused with a message that names it.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import tomllib
@@ -67,8 +68,15 @@ def test_the_calibration_is_a_function_of_its_seed_alone_on_any_number_of_worker
     assert in_process["evaluations"] > 3 * 2 * len(calibration.FITTED)  # per reading: 2 DE generations, a polish
 
 
-def test_another_seed_searches_elsewhere():
-    a = calibration.calibrate(seed=3, generations=1, population=1).values
+def test_another_seed_searches_elsewhere_and_each_phase_reports_its_progress():
+    log = io.StringIO()  # no terminal: each phase's end line (ehservo.progress)
+    a = calibration.calibrate(seed=3, generations=1, population=1, progress=log).values
+    members = 1 * (len(calibration.FITTED) + 1)
+    lines = [line for line in log.getvalue().splitlines() if ", in " in line]  # each phase's end, not the lines between
+    assert [line.split(":")[1].strip() for line in lines] == [
+        "global search", "polishing each reading of PPRC's θ̂", "sensitivity, held ranges, predictions"]
+    assert lines[0].startswith(f"calibrate: global search: {2 * members}/{2 * members} evaluations (100 %)")
+    assert lines[1].startswith(f"calibrate: polishing each reading of PPRC's θ̂: {len(calibration.PPRC_READINGS)}/")
     b = calibration.calibrate(seed=4, generations=1, population=1).values
     assert a != b
 

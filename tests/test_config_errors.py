@@ -110,9 +110,11 @@ def test_override_of_unknown_key_and_bad_override_value_are_errors():
     with pytest.raises(ehservo.ConfigError) as info:
         ehservo.load_case(1, {"plant.mass_lb": 1.0})
     assert keys(info.value.issues) == ["plant.mass_lb"]
+    assert "no 'mass_lb' in [plant]; did you mean 'mass_kg'?" in str(info.value)
     with pytest.raises(ehservo.ConfigError) as info:
         ehservo.load_case(1, {"simulation.controller_period_s": -1e-4})
     assert "simulation.controller_period_s" in keys(info.value.issues)
+    assert "(the value of the override simulation.controller_period_s = -0.0001, not the file's)" in str(info.value)
 
 
 def test_missing_file_is_a_config_error(tmp_path):

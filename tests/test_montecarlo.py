@@ -161,6 +161,10 @@ def test_montecarlo_command_writes_the_table_summary_and_figures(tmp_path, capsy
     clean = [r for r in rows if not r["diverged"]]
     assert clean and all((r["window_start_s"], r["window_end_s"]) == (2.0, 4.0) for r in clean)
     assert all(r["run_max_abs_e"] >= r["max_abs_e"] for r in clean)
+    # the table has both: its run column is the worst of the rows' run_max_abs_e
+    pid = [r for r in clean if r["controller"] == "PID"]
+    assert "run max \\|e\\|: median / worst (m)" in summary and f"/ {max(r['run_max_abs_e'] for r in pid):.3g} |" in summary
+    assert "max |e| over the metrics window [2, 4) s of each run" in captured.out  # and the printed table's
     # stderr is no terminal here: progress as plain lines, the last one the end (ehservo.progress)
     assert captured.err.splitlines()[-1].startswith("montecarlo: 12/12 runs (100 %), in ") and "\r" not in captured.err
 

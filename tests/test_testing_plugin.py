@@ -257,7 +257,7 @@ def test_a_check_longer_than_the_run(ehservo_run):
     result.stdout.fnmatch_lines([
         "*CheckFailed: FAIL: settles to abs_e < 0.001 within 0.01 s of 0 s, until the end; first failing interval "
         "[[]0.01, *; not settled 0.01 s after 0 s: abs_e = * at t = 0.01 s; it settles at * s",
-        "*CheckFailed: FAIL: eventually abs_e > 1 during [[]0, 0.9999[]] s; first failing interval [[]0, 0.9999[]] s;"
+        "*CheckFailed: FAIL: eventually abs_e > 1 during [[]0, 1[]] s; first failing interval [[]0, 0.9999[]] s;"
         " margin -*never held",
         "*CheckFailed: UNTESTED: always abs_e < 0.01 during [[]0.5, 10[]] s; margin +*; the run covers [[]0, 1[]] s,"
         " not all of the window [[]0.5, 10[]] s",

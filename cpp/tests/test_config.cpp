@@ -349,6 +349,12 @@ TEST_CASE("config: an override of a nonexistent key is an error") {
   REQUIRE(ok.config.has_value());
   CHECK(ok.config->simulation.controller_period_s == 5e-5);
   CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kg", "-1.0"}}), "plant.mass_kg", "> 0");
+  // The value came from the override, not the file: the message says so; a near miss gets its suggestion.
+  CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kg", "-1.0"}}), "plant.mass_kg",
+              "(the value of the override plant.mass_kg = -1.0, not the file's)");
+  CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kq", "1.0"}}), "plant.mass_kq",
+              "no 'mass_kq' in [plant]; did you mean 'mass_kg'?");
+  CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kg.x", "1.0"}}), "plant.mass_kg.x", "'plant.mass_kg' is a value");
   CHECK_ISSUE(load_edited(case1_text(), {{"plant.mass_kg", "= ="}}), "plant.mass_kg", "not TOML");
 }
 
@@ -373,7 +379,9 @@ TEST_CASE("config: a plant step outside RK4's stability region is refused, namin
   const ConfigIssue* issue = find_issue(r, "simulation.plant_substeps");
   REQUIRE(issue != nullptr);
   const std::string marker = "plant_substeps = ";
-  const auto at = issue->message.rfind(marker);
+  const auto would_do = issue->message.find(" or more would do");
+  REQUIRE(would_do != std::string::npos);
+  const auto at = issue->message.rfind(marker, would_do);
   REQUIRE(at != std::string::npos);
   const int needed = std::stoi(issue->message.substr(at + marker.size()));
   CHECK(issue->message.find(std::to_string(needed) + " or more would do") != std::string::npos);

@@ -35,12 +35,13 @@ import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence, TextIO
+from typing import Any, Optional, Sequence, TextIO
 
 import numpy as np
 
 from ehservo import _core
 from ehservo.paper import PUBLISHED, comparison
+from ehservo.progress import Progress
 from ehservo.report import format_ratio
 from ehservo.scenarios import case_path, load_case, toml_literal
 
@@ -150,16 +151,24 @@ def objective(metrics: Sequence[dict]) -> float:
 
 
 class RowRunner:
-    """Runs rows on a Dask client, or in this process when client is None (in the given order)."""
+    """Runs rows on a Dask client, or in this process when client is None (in the given order). `progress`
+    (an ehservo.progress.Progress, or None) hears of every set of rows run: its rate-limited line says the job
+    goes on."""
 
     def __init__(self, client=None):
         self.client = client
+        self.progress = None
+        self.sets = 0
 
     def run(self, tasks: Sequence[tuple]) -> list[dict]:
         if self.client is None:
-            return [row_metrics(*t) for t in tasks]
-        futures = self.client.map(row_metrics, *zip(*tasks), pure=False)
-        return self.client.gather(futures)
+            out = [row_metrics(*t) for t in tasks]
+        else:
+            out = self.client.gather(self.client.map(row_metrics, *zip(*tasks), pure=False))
+        self.sets += 1
+        if self.progress is not None:
+            self.progress.advance(0, f"{self.sets} row sets run")
+        return out
 
 
 def _values(x: Sequence[float]) -> dict[str, float]:
@@ -218,15 +227,17 @@ def sensitivity(values: dict[str, float], reading: str, runner: RowRunner) -> li
 
 
 def calibrate(*, seed: int = 1, generations: int = 30, population: int = 8, client=None,
-              progress: Optional[Callable[[int, float], None]] = None) -> Calibration:
+              progress: Optional[TextIO] = None) -> Calibration:
     """Fits FITTED and PPRC's reading to PUBLISHED (see the module's docstring): one global search with the
     reading as an integer variable, then each reading polished from its best values; the profile is the
-    reading whose polished fit has the lowest objective."""
+    reading whose polished fit has the lowest objective. Progress of each phase on `progress`
+    (ehservo.progress: a bar in a terminal, rate-limited lines elsewhere)."""
     from scipy.optimize import differential_evolution
 
     runner = RowRunner(client)
     evaluations = 0
     best = math.inf
+    members = population * (len(FITTED) + 1)  # scipy's population: popsize × the number of parameters
 
     def evaluate_all(_func, xs) -> list[float]:
         # DE's map-like callable: each member's objective, its rows run as tasks across the cluster
@@ -238,26 +249,39 @@ def calibrate(*, seed: int = 1, generations: int = 30, population: int = 8, clie
         energies = [objective(metrics[i * n:(i + 1) * n]) for i in range(len(xs))]
         evaluations += len(xs)
         best = min(best, *energies)
+        search.advance(len(xs), f"best objective {best:.4g}")
         return energies
 
-    def generation_done(*_args, **_kwargs):
-        if progress is not None:
-            progress(evaluations, best)
-
-    result = differential_evolution(
-        lambda x: math.nan,  # never called: evaluate_all computes every member (workers=)
-        [c.search_bounds() for c in FITTED] + [(0, len(PPRC_READINGS) - 1)], seed=seed, popsize=population,
-        maxiter=generations, tol=0.0, polish=False, updating="deferred", workers=evaluate_all,
-        integrality=[False] * len(FITTED) + [True], callback=generation_done)
+    # tol = 0: every generation runs, so the search evaluates the population once and then once a generation
+    with Progress(members * (generations + 1), progress, "evaluations", "calibrate: global search") as search:
+        result = differential_evolution(
+            lambda x: math.nan,  # never called: evaluate_all computes every member (workers=)
+            [c.search_bounds() for c in FITTED] + [(0, len(PPRC_READINGS) - 1)], seed=seed, popsize=population,
+            maxiter=generations, tol=0.0, polish=False, updating="deferred", workers=evaluate_all,
+            integrality=[False] * len(FITTED) + [True])
     start = _values(result.x[:-1])
-    readings = {r: polish(start, r, runner) for r in PPRC_READINGS}
+    readings = {}
+    with Progress(len(PPRC_READINGS), progress, "readings", "calibrate: polishing each reading of PPRC's θ̂") as bar:
+        runner.progress = bar
+        for r in PPRC_READINGS:
+            readings[r] = polish(start, r, runner)
+            bar.advance(1, f"{r}: objective {readings[r]['objective']:.4g}")
     reading = min(PPRC_READINGS, key=lambda r: readings[r]["objective"])
     values = readings[reading]["values"]
-    fitted = runner.run(_row_tasks(values, reading))
+    with Progress(3, progress, "studies", "calibrate: sensitivity, held ranges, predictions") as bar:
+        runner.progress = bar
+        fitted = runner.run(_row_tasks(values, reading))
+        found = {}
+        for name, study in (("sensitivity", lambda: sensitivity(values, reading, runner)),
+                            ("held", lambda: held_ranges(values, reading, runner)),
+                            ("predictions", lambda: predictions({r: readings[r]["values"] for r in PPRC_READINGS},
+                                                                runner))):
+            found[name] = study()
+            bar.advance(1, name)
+    runner.progress = None
     return Calibration(values=values, reading=reading, objective=objective(fitted),
-                       rows=comparison(PUBLISHED, fitted), readings=readings, sensitivity=sensitivity(values, reading, runner),
-                       held=held_ranges(values, reading, runner),
-                       predictions=predictions({r: readings[r]["values"] for r in PPRC_READINGS}, runner),
+                       rows=comparison(PUBLISHED, fitted), readings=readings, sensitivity=found["sensitivity"],
+                       held=found["held"], predictions=found["predictions"],
                        seed=seed, generations=generations, population=population,
                        evaluations=evaluations + sum(r["evaluations"] for r in readings.values()))
 
@@ -354,7 +378,8 @@ def markdown(cal: Calibration) -> str:
         searched = "held" if c.hold is not None else f"{c.low:g} … {c.high:g}{' (log)' if c.log else ''}"
         out.append(f"| {c.name} | {cal.values[c.name]:.4g} | {searched} | {c.doc} |")
     out += [f"| PPRC's θ̂ | {cal.reading} | {', '.join(PPRC_READINGS)} | what PPRC's frozen estimate is |", "",
-            "## Residuals", "", "| row | max \\|e\\| paper | ours | ratio | RMS e paper | ours | ratio | "
+            "## Residuals", "", "max |e| and RMS e over the metrics window, the last 5 s of each run, as the paper's tables "
+            "give them.", "", "| row | max \\|e\\| paper | ours | ratio | RMS e paper | ours | ratio | "
             "Average μ paper | our mean e | our mean \\|e\\| |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in cal.rows:
         out.append(f"| Case {r['case']} {r['key']} {r['label']} | {_e(r['paper_max_abs_e'])} | "
@@ -421,7 +446,7 @@ def print_summary(cal: Calibration, out: TextIO) -> None:
     out.write("fitted: " + ", ".join(f"{k} = {v:.4g}" for k, v in cal.values.items()) +
               f", PPRC θ̂ = {cal.reading}; objective {cal.objective:.4g}\n")
     for r in cal.rows:
-        out.write(f"  Case {r['case']} {r['key']:3} {r['label']:6} max|e| {_e(r['max_abs_e'])} (paper "
+        out.write(f"  Case {r['case']} {r['key']:3} {r['label']:6} max|e| (last 5 s) {_e(r['max_abs_e'])} (paper "
                   f"{_e(r['paper_max_abs_e'])}, ratio {format_ratio(r['max_ratio'])}); RMS e {_e(r['rms_e'])} (paper "
                   f"{_e(r['paper_rms_e'])}, ratio {format_ratio(r['rms_ratio'])})\n")
     for name, r in cal.readings.items():

@@ -41,14 +41,10 @@ def run(args, out: TextIO) -> int:
               f"{len(calibration.PUBLISHED)} published rows, on {where}\n")
     out.flush()
 
-    def progress(evaluations: int, best: float) -> None:
-        out.write(f"  {evaluations} evaluations, best objective {best:.4g}, {time.perf_counter() - started:.0f} s\n")
-        out.flush()
-
     try:
         with dask_client(args.workers, args.scheduler) as client:
             cal = calibration.calibrate(seed=args.seed, generations=args.generations, population=args.population,
-                                        client=client, progress=progress)
+                                        client=client, progress=out)
     except ClusterError as exc:
         raise UsageError(str(exc)) from None
     calibration.print_summary(cal, out)

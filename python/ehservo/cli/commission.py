@@ -84,7 +84,7 @@ def run(args, out: TextIO) -> int:
         before, after = tuned.check
         lines.append(f"Tuned {controller}: objective {tuned.start_value:.4g} with the identified scenario's gains, "
                      f"{tuned.best_value:.4g} for the best of the trials "
-                     f"(`tuning/summary.md`). Check on {args.check_plants} other plants, max |e| median / p95 / worst: "
+                     f"(`tuning/summary.md`). Check on {args.check_plants} other plants, {after['window']}; median / p95 / worst: "
                      f"{_stats(before)} with the identified scenario's gains, {_stats(after)} tuned "
                      f"(`check/summary.md`).")
         out.write(lines[-1] + "\n")
@@ -111,4 +111,5 @@ def run(args, out: TextIO) -> int:
 def _stats(row: dict) -> str:
     def um(x):
         return "∞" if x is None or x == float("inf") else f"{x * 1e6:.0f}"
-    return f"{um(row['median_max_abs_e'])} / {um(row['p95_max_abs_e'])} / {um(row['worst_max_abs_e'])} µm"
+    return (f"{um(row['median_max_abs_e'])} / {um(row['p95_max_abs_e'])} / {um(row['worst_max_abs_e'])} µm (run max "
+            f"|e| median / worst {um(row['run_median_max_abs_e'])} / {um(row['run_worst_max_abs_e'])} µm)")

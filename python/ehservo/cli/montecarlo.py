@@ -70,7 +70,7 @@ def run(args, out: TextIO) -> int:
         raise UsageError(str(exc)) from None
     elapsed = time.perf_counter() - started
     stats = mc_report.statistics(rows, keys)
-    out.write("\n".join(mc_report.statistics_table(stats)) + "\n")
+    out.write(mc_report.window_of(rows) + "\n" + "\n".join(mc_report.statistics_table(stats)) + "\n")
     tails = {}
     explained = list(zip(keys, stats)) if args.explain_tail else []
     for k, st in explained:

@@ -125,7 +125,9 @@ def run(args, out: TextIO) -> int:
         tuning.write_plots(staging, result)
         setup = [f"scenario `{shown(path)}`, controller {key} ({base.label(key)}), period {args.period:g} s, delay "
                  f"{args.delay}", f"{args.plants} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, "
-                 f"margin {plants.margin:g}", f"objective: the {objective.describe()}"
+                 f"margin {plants.margin:g}", f"objective: the {objective.describe()}, max |e| over each run's metrics "
+                 f"window, the last {tuned.to_dict()['metrics']['window_s']:g} s of its "
+                 f"{tuned.to_dict()['simulation']['duration_s']:g} s"
                  + (f"; error transformation {' or '.join(args.transformation)}" if args.transformation else ""),
                  f"{len(result.trials)} trials (TPE, seed {args.seed}) in "
                  f"{time.perf_counter() - started:.0f} s on {where}",

@@ -10,9 +10,10 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-def _max_error(rows: Sequence[dict]) -> np.ndarray:
-    """max |e| of each run, a diverged run's infinite."""
-    return np.array([np.inf if r["diverged"] or r["max_abs_e"] is None else r["max_abs_e"] for r in rows])
+def _max_error(rows: Sequence[dict], key: str = "max_abs_e") -> np.ndarray:
+    """max |e| of each run (over its metrics window; key run_max_abs_e: over the whole run), a diverged run's
+    infinite."""
+    return np.array([np.inf if r["diverged"] or r.get(key) is None else r[key] for r in rows])
 
 
 def funnel_held_share(rows: Sequence[dict]) -> float | None:
@@ -25,17 +26,21 @@ def funnel_held_share(rows: Sequence[dict]) -> float | None:
 
 
 def statistics(rows: Iterable[dict], controllers: Sequence[str]) -> list[dict]:
-    """Per controller: median, 95th percentile and worst max |e| over its runs (a diverged run counts as
-    infinite), the share of clean runs and the share whose funnel held."""
+    """Per controller: median, 95th percentile and worst max |e| over its runs, that over the metrics window
+    and that over the whole run (``run_…``) side by side (a diverged run counts as infinite), the window
+    (``window_of``), the share of clean runs and the share whose funnel held."""
     out = []
     rows = list(rows)
     for key in controllers:
         mine = [r for r in rows if r["controller"] == key]
-        e = _max_error(mine)
+        e, run_e = _max_error(mine), _max_error(mine, "run_max_abs_e")
         out.append({"controller": key, "label": mine[0]["label"] if mine else key, "runs": len(mine),
+                    "window": window_of(mine),
                     "median_max_abs_e": float(np.quantile(e, 0.5, method="inverted_cdf")) if mine else None,
                     "p95_max_abs_e": float(np.quantile(e, 0.95, method="inverted_cdf")) if mine else None,
                     "worst_max_abs_e": float(np.max(e)) if mine else None,
+                    "run_median_max_abs_e": float(np.quantile(run_e, 0.5, method="inverted_cdf")) if mine else None,
+                    "run_worst_max_abs_e": float(np.max(run_e)) if mine else None,
                     "clean_share": float(np.mean([r["clean"] for r in mine])) if mine else None,
                     "funnel_held_share": funnel_held_share(mine),
                     "diverged": int(sum(r["diverged"] for r in mine))})
@@ -70,13 +75,16 @@ def _cell(x) -> str:
 
 
 def statistics_table(stats: Sequence[dict]) -> list[str]:
-    """Markdown rows: median, p95 and worst max |e| and the clean share of each controller."""
-    lines = ["| controller | runs | median max \\|e\\| (m) | p95 max \\|e\\| (m) | worst max \\|e\\| (m) | clean | "
-             "funnel held | diverged |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    """Markdown rows: median, p95 and worst max |e| over the metrics window, median and worst run max |e| (the
+    whole run), the clean share of each controller."""
+    lines = ["| controller | runs | median max \\|e\\| (m) | p95 max \\|e\\| (m) | worst max \\|e\\| (m) | "
+             "run max \\|e\\|: median / worst (m) | clean | funnel held | diverged |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for s in stats:
         held = "—" if s.get("funnel_held_share") is None else f"{s['funnel_held_share']:.1%}"
         lines.append(f"| {s['controller']} ({s['label']}) | {s['runs']} | {_cell(s['median_max_abs_e'])} | "
-                     f"{_cell(s['p95_max_abs_e'])} | {_cell(s['worst_max_abs_e'])} | {s['clean_share']:.1%} | "
+                     f"{_cell(s['p95_max_abs_e'])} | {_cell(s['worst_max_abs_e'])} | "
+                     f"{_cell(s['run_median_max_abs_e'])} / {_cell(s['run_worst_max_abs_e'])} | {s['clean_share']:.1%} | "
                      f"{held} | {s['diverged']} |")
     return lines
 
@@ -85,7 +93,8 @@ def summary_markdown(title: str, setup: Sequence[str], stats: Sequence[dict], fi
                      extra: Sequence[str] = ()) -> str:
     """The summary: the setup, the statistics table, the figures, then `extra` lines (the tail's tables)."""
     lines = [f"# {title}", "", *[f"- {line}" for line in setup], "",
-             "max |e| over the metrics window of each run; a diverged run counts as infinite in the percentiles. "
+             "max |e| over the metrics window of each run, run max |e| over the whole run (the initial error and the "
+             "transient included); a diverged run counts as infinite in the percentiles. "
              "Clean: not diverged and |u| within the valve's ±saturation_v over the whole run. Funnel held: |e| < ρ at "
              "every sample of the run (controllers with a funnel).", "",
              *statistics_table(stats), ""]

@@ -312,6 +312,7 @@ inline ExcitationLoadResult load_excitation_text(const std::string& text, const 
   Validator v(path, out.issues);
   detail::validate_excitation(v, c, rig);
   detail::add_lines(*root, path, {}, out.issues, read_issues);
+  mark_overridden(out.issues, overrides);
   if (out.issues.empty()) out.config = std::move(c);
   return out;
 }

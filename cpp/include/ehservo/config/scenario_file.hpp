@@ -351,6 +351,7 @@ inline LoadResult load_case_text(const std::string& text, const std::string& fil
   detail::validate(c, out.issues);
   detail::add_lines(*root, file, copies, out.issues, read_issues);
   detail::drop_inherited(out.issues, copies, read_issues);
+  mark_overridden(out.issues, overrides);
   if (out.issues.empty()) out.config = std::move(c);
   return out;
 }

@@ -289,20 +289,26 @@ class Validator {
 namespace detail {
 
 // Sets `dotted.key = value` in the table, creating nothing: an override of a
-// key that does not exist is an error like any unknown key.
-inline bool apply_override(toml::table& root, const std::string& dotted, const toml::node& value) {
+// key that does not exist is an error like any unknown key. Empty on
+// success, else what is wrong, with the nearest key where one is near.
+inline std::string apply_override(toml::table& root, const std::string& dotted, const toml::node& value) {
   toml::table* t = &root;
   std::size_t start = 0;
   for (;;) {
     const std::size_t dot = dotted.find('.', start);
     const std::string part = dotted.substr(start, dot == std::string::npos ? std::string::npos : dot - start);
+    const std::string where = start ? "[" + dotted.substr(0, start - 1) + "]" : "the file's top level";
     toml::node* n = t->get(part);
-    if (!n) return false;
+    if (!n) {
+      std::vector<std::string> keys;
+      for (const auto& [k, v] : *t) keys.emplace_back(k.str());
+      return "override of a key the file does not have: no '" + part + "' in " + where + did_you_mean(part, keys);
+    }
     if (dot == std::string::npos) {
       t->insert_or_assign(part, value);
-      return true;
+      return {};
     }
-    if (!n->is_table()) return false;
+    if (!n->is_table()) return "override of a key the file does not have: '" + dotted.substr(0, dot) + "' is a value, not a table";
     t = n->as_table();
     start = dot + 1;
   }
@@ -349,8 +355,22 @@ inline void apply_overrides(toml::table& root, const ConfigOverrides& overrides,
       issues.push_back({file, key, "override value '" + value + "' is not TOML: " + std::string(e.description())});
       continue;
     }
-    if (!detail::apply_override(root, key, *holder.get("value")))
-      issues.push_back({file, key, "override of a key the file does not have"});
+    if (std::string wrong = detail::apply_override(root, key, *holder.get("value")); !wrong.empty())
+      issues.push_back({file, key, wrong});
+  }
+}
+
+// Says so where an issue (from index `from` on) is about a value an override gave, not the file: the key
+// of an override, or a key inside the table an override replaced.
+inline void mark_overridden(std::vector<ConfigIssue>& issues, const ConfigOverrides& overrides, std::size_t from = 0) {
+  for (std::size_t i = from; i < issues.size(); ++i) {
+    for (const auto& [key, value] : overrides) {
+      const std::string& k = issues[i].key;
+      if (k == key || (k.size() > key.size() && k.compare(0, key.size(), key) == 0 && k[key.size()] == '.')) {
+        issues[i].message += " (the value of the override " + key + " = " + value + ", not the file's)";
+        break;
+      }
+    }
   }
 }
 
