@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 
 import numpy as np
@@ -209,13 +210,19 @@ def test_realistic_rig_example_runs_clean():
     assert np.max(np.abs(e)) < rho_inf
 
 
-def test_study_command_writes_its_tables(tmp_path):
+def test_study_command_writes_its_tables(tmp_path, capsys):
     from ehservo.cli import main
 
     assert main(["study", "--plants", "4", "--out", str(tmp_path)]) == 0
+    said = capsys.readouterr().out  # no terminal: each study's end line, with its steps (ehservo.progress)
+    for name in ("funnel", "networks", "initial_estimates", "margin"):
+        assert re.search(rf"(?m)^study: {name}: (\d+)/\1 steps \(100 %\), in ", said), said
     text = (tmp_path / "study.md").read_text()
     for heading in ("Funnel-violation share", "What the networks add", "Initial estimates", "Sampled-loop margin",
                     "Robustness over 4 plants"):
         assert heading in text
     assert text.count("| paper gains, 10 kHz, no delay |") == 1 and "| tuned, 1 kHz, 1 period of delay |" in text
+    elsewhere = [line for line in text.splitlines() if "Case 2's tuned gains" in line]
+    assert [line.split(",")[0] for line in elsewhere] == ["| Case 1", "| the realistic rig"]
+    assert elsewhere[1].split(" | ")[2] == ""  # the realistic rig has no PPARC: an empty cell, not another's
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.json", "study.md"]

@@ -18,15 +18,19 @@ Each study is a function returning plain data; ``run_all`` writes
 
 from __future__ import annotations
 
+import functools
 import json
+import operator
 import os
-import time
 import tomllib
 from pathlib import Path
-from typing import Callable, TextIO
+from typing import Callable, Optional, TextIO
+
+import numpy as np
 
 from ehservo import _core
 from ehservo.margin import period_margin
+from ehservo.progress import Progress
 from ehservo.scenarios import case_path, config_root, load_case, loop_overrides
 
 
@@ -40,7 +44,12 @@ def _metrics(case: int, key: str, overrides: dict | None = None) -> dict:
     return _core.simulate(config, key, trace=False).metrics
 
 
-def funnel_study(cases=(1, 2)) -> list[dict]:
+def _step(progress: Optional[Progress], note: str) -> None:
+    if progress is not None:
+        progress.advance(1, note)
+
+
+def funnel_study(cases=(1, 2), progress: Optional[Progress] = None) -> list[dict]:
     """Funnel-violation share of every PPC controller, both transformations.
 
     The ablations inherit C1's table, so one override switches them all."""
@@ -50,6 +59,7 @@ def funnel_study(cases=(1, 2)) -> list[dict]:
             row = {"case": case, "controller": key, "label": load_case(case).label(key)}
             for form in ("linear", "barrier"):
                 m = _metrics(case, key, {"controllers.C1.error_transformation": form})
+                _step(progress, f"Case {case} {key} {form}")
                 row[form] = {k: m[k] for k in ("funnel_violation_share", "max_abs_e", "rms_e", "diverged")}
             rows.append(row)
     return rows
@@ -59,7 +69,7 @@ PPARC_KEY = {1: "C2", 2: "C3"}  # the paper's labels for PPARC in Cases 1 and 2
 RAW_BOUNDS = [1.0] * 7
 
 
-def network_study(cases=(1, 2)) -> list[dict]:
+def network_study(cases=(1, 2), progress: Optional[Progress] = None) -> list[dict]:
     """C1 against PPARC, max and RMS error, with and without normalisation."""
     rows = []
     for case in cases:
@@ -69,6 +79,7 @@ def network_study(cases=(1, 2)) -> list[dict]:
         ):
             c1 = _metrics(case, "C1", overrides)
             pparc = _metrics(case, PPARC_KEY[case], overrides)
+            _step(progress, f"Case {case}, {variant}")
             rows.append(
                 {
                     "case": case,
@@ -84,7 +95,7 @@ def network_study(cases=(1, 2)) -> list[dict]:
     return rows
 
 
-def initial_estimate_study(case: int = 2) -> list[dict]:
+def initial_estimate_study(case: int = 2, progress: Optional[Progress] = None) -> list[dict]:
     """Every controller of the case with θ̂(0) kept and with θ̂(0) projected."""
     config = load_case(case)
     # The key is set in the tables that have it; the others inherit it from C1.
@@ -95,12 +106,13 @@ def initial_estimate_study(case: int = 2) -> list[dict]:
         overrides = {f"controllers.{k}.project_initial_theta": project for k in owners}
         for key in config.controller_keys:
             m = _metrics(case, key, overrides)
+            _step(progress, f"{key}, θ̂(0) {'projected' if project else 'as printed'}")
             rows.append({"case": case, "project_initial_theta": project, "controller": key,
                          "label": config.label(key), "max_abs_e": m["max_abs_e"], "rms_e": m["rms_e"]})
     return rows
 
 
-def margin_study(cases=(1, 2, 3)) -> list[dict]:
+def margin_study(cases=(1, 2, 3), progress: Optional[Progress] = None) -> list[dict]:
     """Largest clean period of every controller, θ̂(0) as printed and projected."""
     rows = []
     for case in cases:
@@ -110,6 +122,7 @@ def margin_study(cases=(1, 2, 3)) -> list[dict]:
             row = {"case": case, "controller": key}
             for variant, project in (("as_printed", False), ("projected", True)):
                 m = period_margin(case, key, overrides={f"controllers.{k}.project_initial_theta": project for k in owners})
+                _step(progress, f"Case {case} {key}, θ̂(0) {variant.replace('_', ' ')}")
                 row["label"] = m.label
                 row[variant] = {"largest_clean_period_s": m.largest_clean_period_s,
                                 "first_unclean_period_s": m.first_unclean_period_s, "reason": m.reason}
@@ -137,10 +150,12 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progres
     (robustness.plants' default distributions): the README's table (``table = "loops"``: the three loops of
     the module docstring), then what separates them (``table = "parts"``: the paper's gains with a noiseless
     sensor, the period without the delay, the paper's gains with only the robust terms softened as tuned,
-    the tuned gains without the delay, and tuned PPNARC without its networks)."""
+    the tuned gains without the delay, and tuned PPNARC without its networks), and the tuned gains on the
+    same box about Case 1's scenario and the realistic rig (``table = "elsewhere"``)."""
     from ehservo.robustness.plants import DEFAULT_MARGIN, DEFAULT_VARY, PlantSet
     from ehservo.robustness.report import statistics
     from ehservo.robustness.runner import run_plants
+    from ehservo.robustness.tuning import search_space
 
     def plant_set(path: Path, overrides: dict, vary=DEFAULT_VARY) -> PlantSet:
         return PlantSet.of_scenario(path, overrides, vary=vary, margin=DEFAULT_MARGIN, seed=seed)
@@ -151,6 +166,16 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progres
     def tuned_robust_terms(key: str) -> dict:
         robust = load_case(tuned_scenario(ROBUSTNESS_CASE, key)).to_dict()["controllers"][key]["robust"]
         return {f"controllers.{key}.robust.{k}": robust[k] for k in ("sigma1_m2_s3", "sigma2_m2_s5")}
+
+    def tuned_gains(key: str, as_key: str) -> dict:
+        """The gains `ehservo tune` searched for `key`, as tuned for Case 2, as overrides of controller `as_key`
+        of another scenario."""
+        spec = load_case(tuned_scenario(ROBUSTNESS_CASE, key)).to_dict()["controllers"][key]
+        out = {f"controllers.{as_key}.{g.key}": np.asarray(functools.reduce(operator.getitem, g.key.split("."), spec)
+                                                           ).tolist() for g in search_space(spec, CANOPEN_LOOP[0])}
+        if spec["type"] == "ppnarc":
+            out[f"controllers.{as_key}.error_transformation"] = spec["error_transformation"]
+        return out
 
     paper = case_path(ROBUSTNESS_CASE)
     base = load_case(paper, ROBUSTNESS_OVERRIDES)
@@ -172,6 +197,17 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progres
         ("parts", "tuned PPNARC without its networks, 1 kHz, 1 period of delay", funnel[:1],
          lambda key: tuned(key, **{f"controllers.{key}.networks": False})),
     ]
+    labels = base.to_dict()["controllers"]
+    for name, path in (("Case 1", case_path(1)), ("the realistic rig", config_root() / "realistic.toml")):
+        # The same plant box about another scenario's nominal machine, with each controller's gains as tuned
+        # for Case 2's (matched by label: Case 1's PPARC is C2): what the tuning holds where it was not made.
+        other = load_case(path, ROBUSTNESS_OVERRIDES)
+        there = {**ROBUSTNESS_OVERRIDES, **loop_overrides(other, *CANOPEN_LOOP)}
+        theirs = {spec["label"]: k for k, spec in other.to_dict()["controllers"].items()}
+        matched = {theirs[labels[k]["label"]]: k for k in ROBUSTNESS_CONTROLLERS if labels[k]["label"] in theirs}
+        loops.append(("elsewhere", f"{name}, Case 2's tuned gains, 1 kHz, 1 period of delay", tuple(matched),
+                      lambda key, path=path, there=there, matched=matched:
+                      plant_set(path, {**there, **tuned_gains(matched[key], key)})))
     rows = []
     for table, loop, keys, plants_for in loops:
         for key in keys:
@@ -231,11 +267,13 @@ def _markdown(study: dict) -> str:
         rows = study["robustness"]
         lines += ["", f"## Robustness over {rows[0]['runs']} plants (Case {ROBUSTNESS_CASE}): max |e| "
                   "over the metrics window, and the share of clean runs", "",
-                  f"The same plants in every cell (`ehservo.robustness.plants`, seed {STUDY_SEED}, margin 0.1; the "
+                  f"{rows[0]['window']}. The same plants in every cell (`ehservo.robustness.plants`, seed {STUDY_SEED}, margin 0.1; the "
                   f"tuned gains were tuned on other plants, seed {TUNING_SEED}), with a 600 Hz spool drawn over "
                   "240-960 Hz. A diverged run counts as infinite in the percentiles.", "",
                   robustness_table([r for r in rows if r["table"] == "loops"]), "",
-                  "What separates the loops:", "", robustness_table([r for r in rows if r["table"] == "parts"])]
+                  "What separates the loops:", "", robustness_table([r for r in rows if r["table"] == "parts"]),
+                  "", "The tuned gains where they were not tuned (the same box about another scenario's machine):", "",
+                  robustness_table([r for r in rows if r["table"] == "elsewhere"])]
     return "\n".join(lines) + "\n"
 
 
@@ -265,11 +303,12 @@ def robustness_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-STUDIES: dict[str, Callable[[], list]] = {
-    "funnel": funnel_study,
-    "networks": network_study,
-    "initial_estimates": initial_estimate_study,
-    "margin": margin_study,
+# Each study, and the steps it reports to its progress (one per controller and variant it runs).
+STUDIES: dict[str, tuple[Callable[..., list], Callable[[], int]]] = {
+    "funnel": (funnel_study, lambda: 2 * sum(len(_ppnarc_keys(load_case(c))) for c in (1, 2))),
+    "networks": (network_study, lambda: 2 * 2),
+    "initial_estimates": (initial_estimate_study, lambda: 2 * len(load_case(2).controller_keys)),
+    "margin": (margin_study, lambda: 2 * sum(len(load_case(c).controller_keys) for c in (1, 2, 3))),
 }
 
 
@@ -277,11 +316,9 @@ def run_all(out_dir: Path, log: TextIO, client=None, plants: int = 1000) -> dict
     """Every study of STUDIES, then the robustness study on `client` (skipped without one)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     study = {}
-    for name, fn in STUDIES.items():
-        print(f"study: {name} …", file=log, flush=True)
-        started = time.perf_counter()
-        study[name] = fn()
-        print(f"study: {name} done in {time.perf_counter() - started:.0f} s", file=log, flush=True)
+    for name, (fn, steps) in STUDIES.items():
+        with Progress(steps(), log, "steps", f"study: {name}") as bar:
+            study[name] = fn(progress=bar)
     if client is not None:
         print(f"study: robustness over {plants} plants …", file=log, flush=True)
         study["robustness"] = robustness_study(client, plants, progress=log)
