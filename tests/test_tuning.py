@@ -214,3 +214,13 @@ def test_the_shipped_tuned_files_are_case2_in_the_canopen_loop_with_only_the_gai
     space = {f"controllers.{key}.{g.key}" for g in tuning.search_space(base.to_dict()["controllers"][key], 1e-3)}
     assert changed and changed <= space
     assert tuned.keys() == expected.keys()
+
+
+def test_the_summary_shows_a_searched_error_transformation_by_name():
+    result = tuning.TuningResult(controller="C1", overrides={"controllers.C1.k1": 12.5,
+                                                             "controllers.C1.rate_theta": [1.0, 2.0],
+                                                             "controllers.C1.error_transformation": "barrier"},
+                                 best_value=1e-4, start_value=2e-4, objective=tuning.Objective("cvar"), trials=[],
+                                 study=None)
+    text = tuning.summary_markdown("t", [], result)
+    assert "| `controllers.C1.error_transformation` | barrier |" in text and "| `controllers.C1.k1` | 12.5 |" in text

@@ -298,7 +298,8 @@ def summary_markdown(title: str, setup: Sequence[str], result: TuningResult) -> 
              f"plus {PENALTY_M} m × the share of bad runs): the scenario's own gains {result.start_value:.4g}, tuned "
              f"{result.best_value:.4g} after {len(result.trials)} trials.", "", "| gain | tuned |", "|---|---:|"]
     for key, value in result.overrides.items():
-        shown = ", ".join(f"{v:.4g}" for v in value) if isinstance(value, list) else f"{value:.4g}"
+        shown = (", ".join(f"{v:.4g}" for v in value) if isinstance(value, list) else value if isinstance(value, str)
+                 else f"{value:.4g}")  # a vector, the error transformation by name, a gain
         lines.append(f"| `{key}` | {shown} |")
     lines += ["", "![history](history.png)"] + (["", "![importance](importance.png)"] if len(result.trials) >= 2
                                                   else [])
