@@ -211,7 +211,10 @@ def test_the_shipped_tuned_files_are_case2_in_the_canopen_loop_with_only_the_gai
     expected = _flat(ehservo.load_case(2, {**study.ROBUSTNESS_OVERRIDES,
                                            **loop_overrides(base, *study.CANOPEN_LOOP)}).to_dict())
     changed = {k for k in tuned if tuned[k] != expected[k]}
-    space = {f"controllers.{key}.{g.key}" for g in tuning.search_space(base.to_dict()["controllers"][key], 1e-3)}
+    spec = base.to_dict()["controllers"][key]
+    space = {f"controllers.{key}.{g.key}" for g in tuning.search_space(spec, 1e-3)}
+    if spec["type"] == "ppnarc":  # the tail retune searched the error transformation too
+        space.add(f"controllers.{key}.error_transformation")
     assert changed and changed <= space
     assert tuned.keys() == expected.keys()
 
