@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 
 import ehservo
@@ -21,8 +23,8 @@ FAST = {"simulation.duration_s": 4.0, "metrics.window_s": 2.0, "simulation.contr
 KEYS = ["C3", "PID"]
 
 
-def plant_set(seed=7, vary=mc.DEFAULT_VARY, margin=0.1, overrides=FAST) -> mc.PlantSet:
-    return mc.PlantSet.of_scenario(CASE2, overrides, vary=vary, margin=margin, seed=seed)
+def plant_set(seed=7, vary=mc.DEFAULT_VARY, margin=0.1, overrides=FAST, theta_margin=None) -> mc.PlantSet:
+    return mc.PlantSet.of_scenario(CASE2, overrides, vary=vary, margin=margin, seed=seed, theta_margin=theta_margin)
 
 
 # -- the batch runner --------------------------------------------------------------------------------------------
@@ -73,13 +75,71 @@ def test_every_draw_lies_in_its_widened_interval():
     assert (lo, hi) == pytest.approx((m * box["theta_min"][0] - 0.2 * m * (box["theta_max"][0] - box["theta_min"][0]),
                                       m * box["theta_max"][0] + 0.2 * m * (box["theta_max"][0] - box["theta_min"][0])))
     assert bounds["plant.valve_gain_kq"][0] < m * box["theta_min"][3] / beta < bounds["plant.valve_gain_kq"][1]
+    at_drawn_bulk = ("plant.internal_leakage_m3_per_s_pa", "plant.valve_gain_kq")  # θ3, θ4: see the next test
     for i in range(40):
         drawn = plants.draws(i, d)
         for key, (lo, hi) in bounds.items():
-            assert lo <= drawn[key] <= hi, key
+            if key not in at_drawn_bulk:
+                assert lo <= drawn[key] <= hi, key
         assert drawn["plant.valve.spool_dynamics"] is True and drawn["plant.position_noise.enabled"] is True
         assert all(0 <= drawn[f"disturbances.{n}.phase_rad"] < 2 * math.pi for n in d["disturbances"])
         assert drawn["simulation.input_delay_periods"] in (0, 1)
+
+
+def test_every_plants_theta_lies_in_the_widened_box_whatever_its_bulk_modulus():
+    # θ3 = βe·Ci/m and θ4 = βe·kq/m: Ci and kq follow the sample's βe, so a soft oil with a low-gain valve
+    # does not take θ4 out of the box the controllers are given (it did, by up to 28 %, when kq was drawn
+    # at the nominal βe).
+    margin = 0.1
+    plants = plant_set(margin=margin)
+    d = plants.base().to_dict()
+    m = d["plant"]["mass_kg"]
+    lo, hi = (np.array(d["parameter_box"][k]) for k in ("theta_min", "theta_max"))
+    lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
+    betas = []
+    for i in range(300):
+        drawn = plants.draws(i, d)
+        beta = drawn["plant.bulk_modulus_pa"]
+        betas.append(beta)
+        theta = np.array([drawn["plant.viscous_friction_n_s_per_m"] / m, beta / m,
+                          beta * drawn["plant.internal_leakage_m3_per_s_pa"] / m, beta * drawn["plant.valve_gain_kq"] / m])
+        assert np.all((lo <= theta) & (theta <= hi)), (i, theta)
+    # the oil did vary over the set: the box held across βe, not at one βe
+    assert (max(betas) - min(betas)) / d["plant"]["bulk_modulus_pa"] > 0.3
+    # Drawing βe as well changes Ci and kq, not their θ3 and θ4: one more quantity moves no other's θ
+    without_oil = plant_set(vary=tuple(v for v in mc.DEFAULT_VARY if v != "bulk_modulus"), margin=margin)
+    for i in range(5):
+        a, b = plants.draws(i, d), without_oil.draws(i, d)
+        assert a["plant.valve_gain_kq"] != b["plant.valve_gain_kq"]
+        for key in ("plant.internal_leakage_m3_per_s_pa", "plant.valve_gain_kq"):
+            assert a["plant.bulk_modulus_pa"] * a[key] == pytest.approx(d["plant"]["bulk_modulus_pa"] * b[key],
+                                                                        rel=1e-12)
+    # βe not drawn: the nominal one converts
+    fixed_oil = plant_set(vary=("leakage", "valve_gain"), margin=margin)
+    kq = fixed_oil.draws(3, d)["plant.valve_gain_kq"]
+    assert lo[3] <= d["plant"]["bulk_modulus_pa"] * kq / m <= hi[3]
+
+
+def test_a_theta_margin_widens_the_box_alone():
+    d = plant_set().base().to_dict()
+    lo, hi = (np.array(d["parameter_box"][k]) for k in ("theta_min", "theta_max"))
+    wrong = plant_set(margin=0.1, theta_margin=0.3)
+    assert wrong.margins() == "margin 0.1, θ's 0.3" and plant_set().margins() == "margin 0.1"
+    m, nominal_spool = d["plant"]["mass_kg"], d["plant"]["valve"]["spool_natural_frequency_rad_s"]
+    beyond, spools = [], []
+    for i in range(300):
+        drawn = wrong.draws(i, d)
+        th = np.array([drawn["plant.viscous_friction_n_s_per_m"] / m, drawn["plant.bulk_modulus_pa"] / m,
+                       drawn["plant.bulk_modulus_pa"] * drawn["plant.internal_leakage_m3_per_s_pa"] / m,
+                       drawn["plant.bulk_modulus_pa"] * drawn["plant.valve_gain_kq"] / m])
+        assert np.all((lo - 0.3 * (hi - lo) <= th) & (th <= hi + 0.3 * (hi - lo)))
+        beyond.append(np.any((th < lo - 0.1 * (hi - lo)) | (th > hi + 0.1 * (hi - lo))))
+        spools.append(drawn["plant.valve.spool_natural_frequency_rad_s"] / nominal_spool)
+    assert np.mean(beyond) > 0.3  # θ does go beyond the 10 % …
+    assert 0.4 <= min(spools) and max(spools) <= 1.6  # … while the spool keeps the set's own margin 0.1
+    # and sample i's other draws are those of the set without it
+    assert {k: v for k, v in wrong.draws(4, d).items() if "spool" in k or "noise" in k} == \
+        {k: v for k, v in plant_set().draws(4, d).items() if "spool" in k or "noise" in k}
 
 
 def test_a_drawn_period_keeps_the_plants_step():
@@ -177,6 +237,8 @@ MC_BAD = [
     (["--samples", "4", "--margin", "3"], "makes bulk_modulus non-physical"),
     (["--samples", "4", "--vary", "spool", "--margin", "1"], "makes spool non-physical"),
     (["--samples", "4", "--margin", "nan"], "--margin nan: must be a finite number >= 0"),
+    (["--samples", "4", "--theta-margin", "-0.1"], "--theta-margin -0.1: must be a finite number >= 0"),
+    (["--samples", "4", "--theta-margin", "3"], "--theta-margin 3 makes bulk_modulus non-physical"),
     (["--samples", "4", "--controller", "C9"], "no controller 'C9'"),
     (["--samples", "4", "--workers", "0"], "--workers must be >= 1"),
     (["--samples", "4", "--seed", "-1"], "--seed must be >= 0, got -1"),

@@ -39,7 +39,7 @@ from typing import Any, Optional, Sequence, TextIO
 
 import numpy as np
 
-from ehservo import _core
+from ehservo import _core, theta
 from ehservo.paper import PUBLISHED, comparison
 from ehservo.progress import Progress
 from ehservo.report import format_ratio
@@ -106,10 +106,7 @@ def pprc_theta(case: int, reading: str) -> list[float]:
     if reading == "initial":
         return list(d["controllers"]["C1"]["initial_theta"])
     if reading == "nominal":
-        p = d["plant"]
-        beta_m = p["bulk_modulus_pa"] / p["mass_kg"]
-        return [p["viscous_friction_n_s_per_m"] / p["mass_kg"], beta_m, beta_m * p["internal_leakage_m3_per_s_pa"],
-                beta_m * p["valve_gain_kq"]]
+        return theta.of_plant(d["plant"]).tolist()
     if reading == "centre":
         box = d["parameter_box"]
         return [(lo + hi) / 2 for lo, hi in zip(box["theta_min"], box["theta_max"])]

@@ -162,7 +162,7 @@ def cluster_options(workers: Optional[int]) -> int:
 
 
 def plant_set(args, path: Path, overrides: dict):
-    """The Monte Carlo set of --vary, --margin and --seed on the scenario, checked before any run."""
+    """The Monte Carlo set of --vary, --margin, --theta-margin and --seed on the scenario, checked before any run."""
     from ehservo.robustness.plants import DEFAULT_VARY, MonteCarloError, PlantSet, check_plant_set
 
     if args.seed < 0:
@@ -170,7 +170,8 @@ def plant_set(args, path: Path, overrides: dict):
     vary = tuple(v.strip() for v in args.vary.split(",") if v.strip()) if args.vary is not None else DEFAULT_VARY
     if args.vary is not None and not vary:
         raise UsageError("--vary: names no quantity")
-    plants = PlantSet.of_scenario(path, overrides, vary=vary, margin=args.margin, seed=args.seed)
+    plants = PlantSet.of_scenario(path, overrides, vary=vary, margin=args.margin, seed=args.seed,
+                                  theta_margin=args.theta_margin)
     try:
         return plants, check_plant_set(plants)
     except MonteCarloError as exc:
@@ -195,12 +196,14 @@ def cluster_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def plant_set_arguments(parser: argparse.ArgumentParser, seed_help: str) -> None:
-    """--seed, --vary, --margin and --set: the Monte Carlo set of plants (ehservo.robustness.plants)."""
+    """--seed, --vary, --margin, --theta-margin and --set: the Monte Carlo set of plants (ehservo.robustness.plants)."""
     parser.add_argument("--seed", type=int, default=1, help=seed_help)
     parser.add_argument("--vary", metavar="NAMES", help="comma-separated quantities to draw (default: friction, "
                         "bulk_modulus, leakage, valve_gain, spool, noise, disturbance; also mass, period, delay)")
     parser.add_argument("--margin", type=float, default=0.1, help="widen every interval by this share of its width "
                         "on each side (default 0.1)")
+    parser.add_argument("--theta-margin", type=float, metavar="MARGIN", help="widen θ's intervals by this share "
+                        "instead, the rest by --margin: a parameter box wrong by that much (default: --margin)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a scenario value first (repeatable)")
 

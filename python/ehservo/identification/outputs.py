@@ -13,6 +13,7 @@ import numpy as np
 from scipy import signal
 
 import ehservo
+from ehservo import theta
 from ehservo.figures import THETA_LABELS, new_figure, save_figure
 from ehservo.staging import staged
 from ehservo.identification import equations as eq
@@ -32,8 +33,7 @@ def identified_scenario(scenario: dict, result, model: eq.KnownModel) -> dict:
     th, m = result.theta, model.mass_kg
     plant = scenario["plant"]
     plant.update({f.name: getattr(model, f.name) for f in fields(model)})
-    plant.update(bulk_modulus_pa=th[1] * m, viscous_friction_n_s_per_m=th[0] * m,
-                 internal_leakage_m3_per_s_pa=th[2] / th[1], valve_gain_kq=th[3] / th[1])
+    plant.update(theta.physical(th, m))
     plant["unmodelled"] = rules.unmodelled(result.nuisance, scenario, m, th[1])
     scenario["parameter_box"] = {"theta_min": result.theta_min.tolist(), "theta_max": result.theta_max.tolist()}
     for spec in scenario["controllers"].values():

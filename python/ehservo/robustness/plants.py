@@ -2,13 +2,15 @@
 the seed.
 
 Distributions. Every interval [lo, hi] below is widened by ``margin · (hi − lo)`` on each side (``--margin``,
-default 0.1); the phases are not. θ's physical parameters are uniform over the interval Table 2's box
-(``parameter_box``) gives them at the scenario's nominal mass and bulk modulus:
+default 0.1), θ's by ``theta_margin`` if given (``--theta-margin``: a box wrong by that much, the rest of the
+set as it was); the phases are not. θ is uniform over Table 2's box (``parameter_box``) so widened, and each
+physical parameter follows from its θ at the scenario's nominal mass and the sample's own bulk modulus βe
+(the nominal one if βe is not drawn):
 
-    friction      plant.viscous_friction_n_s_per_m     m·[θ1min, θ1max]
-    bulk_modulus  plant.bulk_modulus_pa                m·[θ2min, θ2max]
-    leakage       plant.internal_leakage_m3_per_s_pa   m·[θ3min, θ3max] / βe
-    valve_gain    plant.valve_gain_kq                  m·[θ4min, θ4max] / βe
+    friction      plant.viscous_friction_n_s_per_m     m·θ1,   θ1 in [θ1min, θ1max]
+    bulk_modulus  plant.bulk_modulus_pa                m·θ2,   θ2 in [θ2min, θ2max]
+    leakage       plant.internal_leakage_m3_per_s_pa   m·θ3/βe, θ3 in [θ3min, θ3max]
+    valve_gain    plant.valve_gain_kq                  m·θ4/βe, θ4 in [θ4min, θ4max]
     mass          plant.mass_kg                        [0.8, 1.2]·m                (only if asked)
     spool         plant.valve.spool_dynamics = true, spool_natural_frequency_rad_s  [0.5, 1.5]·ωn
     noise         plant.position_noise.enabled = true, power_m2_s  [0.5, 1.5]·P, a seed per sample
@@ -18,7 +20,15 @@ default 0.1); the phases are not. θ's physical parameters are uniform over the 
 
 Sample i of seed S draws each quantity j (its place in this table) from ``numpy.random.default_rng([S, i, j])``:
 a sample depends on (S, i) alone, whatever the number of workers or the chunking, and asking for one more
-quantity changes no other quantity's draw.
+quantity changes no other quantity's θ or value, except that Ci and kq follow a drawn βe (their θ3, θ4 do not).
+
+Why θ, not the physical parameters, is drawn: θ3 = βe·Ci/m and θ4 = βe·kq/m carry βe. Drawn independently of
+βe at a 10 % margin, Ci and kq put θ3, θ4 far outside the box (θ4 down to 0.086 against θ4min = 0.12 on
+Case 2's box: a soft oil with a low-gain valve), where the projection (14) cannot follow and the robust gain
+(43) does not hold. A set is the box the controllers are given, so its plants are in it: the default margin
+already takes θ 10 % of the box's width beyond it on each side, and ``--theta-margin`` asks for a box wrong by
+a chosen share. Drawing the mass (a load the controllers' model does not know) moves every θ by m/m′ too:
+such a set tests the box wider than written.
 
 """
 
@@ -43,7 +53,7 @@ class MonteCarloError(ValueError):
 
 @dataclass(frozen=True)
 class Interval:
-    """One drawn value: uniform over [lo, hi], widened by the margin, positive."""
+    """One drawn value: uniform over [lo, hi], widened by the margin, positive (Ci, kq: at the nominal βe)."""
 
     key: str
     lo: float
@@ -63,12 +73,17 @@ class Uncertainty:
     fixed: Callable[[dict], dict] = lambda d: {}  # keys set alongside (switches)
     phases: Callable[[dict], list[str]] = lambda d: []  # keys drawn uniform over [0, 2π)
     seed_key: Optional[str] = None  # a key drawn as a seed in [1, 2³¹)
+    # Factor from the value at the nominal βe to the value at the sample's (`drawn` so far): θ3, θ4 → Ci, kq.
+    at_drawn_bulk: bool = False
+    of_theta: bool = False  # an interval of θ's box: widened by theta_margin if the set has one
 
-    def draw(self, rng: np.random.Generator, d: dict, margin: float) -> dict:
+    def draw(self, rng: np.random.Generator, d: dict, margin: float, drawn: dict) -> dict:
         out = dict(self.fixed(d))
+        scale = _nominal_per_drawn_bulk(d, drawn) if self.at_drawn_bulk else 1.0
         for iv in self.intervals(d):
             lo, hi = iv.widened(0.0 if iv.integer else margin)
-            out[iv.key] = int(rng.integers(int(lo), int(hi) + 1)) if iv.integer else float(rng.uniform(lo, hi))
+            out[iv.key] = (int(rng.integers(int(lo), int(hi) + 1)) if iv.integer
+                           else float(rng.uniform(lo, hi)) * scale)
         for key in self.phases(d):
             out[key] = float(rng.uniform(0.0, 2 * math.pi))
         if self.seed_key:
@@ -104,6 +119,11 @@ def _mass_per_bulk(d: dict) -> float:
     return float(d["plant"]["mass_kg"]) / float(d["plant"]["bulk_modulus_pa"])
 
 
+def _nominal_per_drawn_bulk(d: dict, drawn: dict) -> float:
+    nominal = float(d["plant"]["bulk_modulus_pa"])
+    return nominal / float(drawn.get("plant.bulk_modulus_pa", nominal))
+
+
 def _disturbance_amplitudes(d: dict) -> list[Interval]:
     return [Interval(f"disturbances.{n}.amplitude", 0.5 * float(d["disturbances"][n]["amplitude"]),
                      1.5 * float(d["disturbances"][n]["amplitude"])) for n in d["disturbances"]]
@@ -115,10 +135,12 @@ def _delay(d: dict) -> list[Interval]:
 
 
 UNCERTAINTIES: tuple[Uncertainty, ...] = (
-    Uncertainty("friction", True, _box("plant.viscous_friction_n_s_per_m", 0, _mass)),
-    Uncertainty("bulk_modulus", True, _box("plant.bulk_modulus_pa", 1, _mass)),
-    Uncertainty("leakage", True, _box("plant.internal_leakage_m3_per_s_pa", 2, _mass_per_bulk)),
-    Uncertainty("valve_gain", True, _box("plant.valve_gain_kq", 3, _mass_per_bulk)),
+    Uncertainty("friction", True, _box("plant.viscous_friction_n_s_per_m", 0, _mass), of_theta=True),
+    Uncertainty("bulk_modulus", True, _box("plant.bulk_modulus_pa", 1, _mass), of_theta=True),
+    Uncertainty("leakage", True, _box("plant.internal_leakage_m3_per_s_pa", 2, _mass_per_bulk), at_drawn_bulk=True,
+                of_theta=True),
+    Uncertainty("valve_gain", True, _box("plant.valve_gain_kq", 3, _mass_per_bulk), at_drawn_bulk=True,
+                of_theta=True),
     Uncertainty("mass", False, _relative("plant.mass_kg", ("plant", "mass_kg"), 0.8, 1.2)),
     Uncertainty("spool", True,
                 _relative("plant.valve.spool_natural_frequency_rad_s",
@@ -135,12 +157,14 @@ UNCERTAINTIES: tuple[Uncertainty, ...] = (
 )
 NAMES = tuple(u.name for u in UNCERTAINTIES)
 DEFAULT_VARY = tuple(u.name for u in UNCERTAINTIES if u.default)
+# How θ's physical parameters follow from the draws; a stored tuning study resumes only on the same.
+PLANT_DRAW = "theta over the box; Ci, kq at the sample's bulk modulus"
 
 
 @dataclass(frozen=True)
 class PlantSet:
     """What a Monte Carlo set is: a scenario (its text, so a remote worker needs no file), the overrides on
-    it, the quantities drawn, the margin and the seed. Sample i is a function of this and i alone."""
+    it, the quantities drawn, the margins and the seed. Sample i is a function of this and i alone."""
 
     text: str
     name: str
@@ -148,14 +172,23 @@ class PlantSet:
     vary: tuple
     margin: float
     seed: int
+    theta_margin: Optional[float] = None  # θ's intervals' margin; None: `margin`
 
     @classmethod
-    def of_scenario(cls, path: Path, overrides: dict, *, vary: Sequence[str], margin: float, seed: int) -> "PlantSet":
+    def of_scenario(cls, path: Path, overrides: dict, *, vary: Sequence[str], margin: float, seed: int,
+                    theta_margin: Optional[float] = None) -> "PlantSet":
         """The set on a scenario file, its every value written out (a controller with base = "C1" too), so a
         sample or a tuning trial can override any key. Raises ConfigError if the file does not load."""
         text = toml_document(load_case(path).to_dict(), f"{path}, every value written out")
         return cls(text=text, name=str(path), overrides=tuple(overrides.items()), vary=tuple(vary), margin=margin,
-                   seed=seed)
+                   seed=seed, theta_margin=theta_margin)
+
+    def margin_of(self, u: Uncertainty) -> float:
+        return self.theta_margin if u.of_theta and self.theta_margin is not None else self.margin
+
+    def margins(self) -> str:
+        """"margin 0.1", or "margin 0.1, θ's 0.3" with a theta_margin: as reports print the set."""
+        return f"margin {self.margin:g}" + (f", θ's {self.theta_margin:g}" if self.theta_margin is not None else "")
 
     def base(self) -> _core.CaseConfig:
         return load_case_text(self.text, self.name, dict(self.overrides))
@@ -166,7 +199,7 @@ class PlantSet:
         out: dict = {}
         for j, u in enumerate(UNCERTAINTIES):
             if u.name in self.vary:
-                out.update(u.draw(np.random.default_rng([self.seed, i, j]), d, self.margin))
+                out.update(u.draw(np.random.default_rng([self.seed, i, j]), d, self.margin_of(u), out))
         return out
 
     def sample(self, i: int, base: Optional[_core.CaseConfig] = None,
@@ -190,19 +223,28 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
     unknown = [v for v in plants.vary if v not in NAMES]
     if unknown:
         raise MonteCarloError(f"--vary {unknown[0]}: no such quantity (known: {', '.join(NAMES)})")
-    if not (plants.margin >= 0 and math.isfinite(plants.margin)):
-        raise MonteCarloError(f"--margin {plants.margin}: must be a finite number >= 0")
+    for flag, margin in (("--margin", plants.margin), ("--theta-margin", plants.theta_margin)):
+        if margin is not None and not (margin >= 0 and math.isfinite(margin)):
+            raise MonteCarloError(f"{flag} {margin}: must be a finite number >= 0")
     d = base.to_dict()
+    bulk = next(u for u in UNCERTAINTIES if u.name == "bulk_modulus")
+    # Ci and kq reach their ends at the other end of a drawn βe: the factors nominal βe / drawn βe at its ends
+    beta_ends = (tuple(_nominal_per_drawn_bulk(d, {iv.key: end}) for iv in bulk.intervals(d)
+                       for end in iv.widened(plants.margin_of(bulk)))
+                 if bulk.name in plants.vary else (1.0,))
     for u in UNCERTAINTIES:
         if u.name not in plants.vary:
             continue
+        margin = plants.margin_of(u)
+        flag = f"--theta-margin {margin:g}" if u.of_theta and plants.theta_margin is not None else f"--margin {margin:g}"
+        scales = beta_ends if u.at_drawn_bulk else (1.0,)
         for iv in u.intervals(d):
-            lo, hi = iv.widened(0.0 if iv.integer else plants.margin)
+            lo, hi = iv.widened(0.0 if iv.integer else margin)
             if not lo > 0 and iv.key != "simulation.input_delay_periods":
                 raise MonteCarloError(
-                    f"--margin {plants.margin:g} makes {u.name} non-physical: {iv.key} would reach {lo:.4g} "
+                    f"{flag} makes {u.name} non-physical: {iv.key} would reach {lo:.4g} "
                     f"(from [{iv.lo:.4g}, {iv.hi:.4g}]); it must stay > 0")
-            for end in (lo, hi):
+            for end in (lo * min(scales), hi * max(scales)):
                 value = int(end) if iv.integer else end
                 try:
                     overrides = {**dict(plants.overrides), **u.fixed(d), iv.key: value}
@@ -211,6 +253,6 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
                     load_case_text(plants.text, plants.name, overrides)
                 except _core.ConfigError as exc:
                     issue = exc.issues[0]
-                    raise MonteCarloError(f"--margin {plants.margin:g}: {u.name} at an end of its interval, {iv.key} = "
+                    raise MonteCarloError(f"{flag}: {u.name} at an end of its interval, {iv.key} = "
                                           f"{value:.4g}, is refused: {issue[1]}: {issue[2]}") from None
     return base
