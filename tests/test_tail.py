@@ -9,7 +9,7 @@ import pytest
 from scipy import stats
 
 import ehservo
-from ehservo import cli
+from ehservo import _core, cli, theta
 from ehservo.robustness import plants as mc
 from ehservo.robustness import tail
 from ehservo.robustness.report import read_parquet
@@ -66,10 +66,10 @@ def test_extreme_draws_name_the_corner_a_plant_sits_in():
 def test_each_ablation_is_one_change_on_the_drawn_plant():
     plants = mc.PlantSet.of_scenario(ehservo.case_path(2), FAST, vary=mc.DEFAULT_VARY, margin=0.1, seed=4)
     base = plants.base().to_dict()
-    changes = tail.ablations(base, "C1")
-    assert set(changes) == {"no delay", "ideal valve", "nominal βe", "no noise", "no disturbance", "no networks",
-                            "barrier transformation"}  # Case 2's C1 is linear: the other one is the barrier
-    assert "no networks" not in tail.ablations(base, "PID")
+    changes = tail.ablations(base, "C1", tail.sample_plant(plants, 3))
+    assert set(changes) == {"no delay", "ideal valve", "nominal βe", "no noise", "no disturbance", "θ in the box",
+                            "no networks", "barrier transformation"}  # Case 2's C1 is linear: the other is barrier
+    assert "no networks" not in tail.ablations(base, "PID", tail.sample_plant(plants, 3))
     drawn, as_drawn = plants.sample(3)
     _, ideal = plants.sample(3, extra=changes["ideal valve"])
     a, b = as_drawn.to_dict(), ideal.to_dict()
@@ -79,10 +79,51 @@ def test_each_ablation_is_one_change_on_the_drawn_plant():
     assert toml_document(a) == toml_document(b)  # that one change and nothing else
 
 
+def test_theta_in_the_box_moves_only_what_is_outside_and_keeps_the_rest_of_theta():
+    base = ehservo.load_case(2).to_dict()
+    lo, hi = (np.array(base["parameter_box"][k]) for k in ("theta_min", "theta_max"))
+    inside = dict(base["plant"])
+    assert tail.theta_in_box(base, inside) == {} and tail.outside_box(base, inside) == ""
+    # a soft oil with a low-gain valve: θ2 and θ4 below the box, θ1 and θ3 inside
+    th = np.array([lo[0] + 0.5 * (hi[0] - lo[0]), lo[1] - 0.4 * (hi[1] - lo[1]), lo[2] + 0.25 * (hi[2] - lo[2]),
+                   lo[3] - 0.2 * (hi[3] - lo[3])])
+    plant = {**inside, **theta.physical(th, inside["mass_kg"])}
+    assert tail.outside_box(base, plant) == (f"θ2 {th[1]:.3g}: 40 % of the box's width below, "
+                                             f"θ4 {th[3]:.3g}: 20 % of the box's width below")
+    moved = {**plant, **{k.removeprefix("plant."): v for k, v in tail.theta_in_box(base, plant).items()}}
+    assert theta.of_plant(moved) == pytest.approx([th[0], lo[1], th[2], lo[3]], rel=1e-12)
+    # clipped onto the box is on it, whatever the round trip θ → b, βe, Ci, kq → θ leaves in the last bits
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        plant = {**inside, **theta.physical(lo + rng.uniform(-0.5, 1.5, 4) * (hi - lo), inside["mass_kg"])}
+        moved = {**plant, **{k.removeprefix("plant."): v for k, v in tail.theta_in_box(base, plant).items()}}
+        assert tail.outside_box(base, moved) == "" and tail.theta_in_box(base, moved) == {}
+    high = {**inside, **theta.physical([hi[0] + 0.5 * (hi[0] - lo[0]), *th[1:]], inside["mass_kg"])}
+    assert tail.outside_box(base, high).startswith(f"θ1 {hi[0] + 0.5 * (hi[0] - lo[0]):.3g}: 50 % of the box's "
+                                                   "width above")
+
+
+def test_the_nominal_bulk_modulus_keeps_theta3_and_theta4():
+    base = ehservo.load_case(2).to_dict()
+    soft = {**base["plant"], "bulk_modulus_pa": 0.8 * base["plant"]["bulk_modulus_pa"]}
+    changed = {**soft, **{k.removeprefix("plant."): v for k, v in tail.nominal_bulk_modulus(base, soft).items()}}
+    assert changed["bulk_modulus_pa"] == base["plant"]["bulk_modulus_pa"]
+    assert theta.of_plant(changed)[2:] == pytest.approx(theta.of_plant(soft)[2:], rel=1e-12)  # θ3, θ4 kept
+    assert theta.of_plant(changed)[1] == pytest.approx(theta.of_plant(base["plant"])[1], rel=1e-12)  # θ2 nominal
+
+
+def test_theta_of_a_plant_table_is_the_plants_own_and_its_inverse():
+    config = ehservo.load_case(2)
+    plant = config.to_dict()["plant"]
+    assert theta.of_plant(plant) == pytest.approx(np.array(_core.AsymmetricCylinder(config).theta), rel=1e-12)
+    back = theta.physical(theta.of_plant(plant), plant["mass_kg"])
+    assert back == pytest.approx({k: plant[k] for k in theta.PHYSICAL_KEYS}, rel=1e-12)
+
+
 def test_ablate_reruns_each_sample_as_drawn_exactly_and_with_every_change():
     plants = mc.PlantSet.of_scenario(ehservo.case_path(2), FAST, vary=mc.DEFAULT_VARY, margin=0.1, seed=4)
     out = tail.ablate(plants, "C3", [2, 5])
-    changes = ["as drawn", *tail.ablations(plants.base().to_dict(), "C3")]
+    changes = ["as drawn", *tail.ablations(plants.base().to_dict(), "C3", tail.sample_plant(plants, 2))]
     assert [(r.sample, r.change) for r in out] == [(i, c) for i in (2, 5) for c in changes]
     reference = {r["sample"]: r for r in run_chunk(plants, [2, 5], ["C3"])}
     for r in out:
@@ -102,6 +143,7 @@ def test_montecarlo_explains_the_tail_in_its_summary(tmp_path, capsys):
     assert "explaining C3's tail: its 2 worst plants" in captured.out
     summary = (out / "summary.md").read_text(encoding="utf-8")
     assert "## Why C3's tail fails (PPARC)" in summary and "![tail_C3.png](tail_C3.png)" in summary
+    assert "| θ outside the box |" in summary and "| `theta.theta4` |" in summary  # θ beside the draws
     table = [line for line in summary.splitlines() if line.startswith("| ") and "as drawn" not in line]
     worst = tail.worst_samples(read_parquet(out / "runs.parquet"), 2)
     assert [line.split(" | ")[0] for line in table[-2:]] == [f"| {i}" for i in worst]

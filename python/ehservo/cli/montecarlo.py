@@ -18,8 +18,9 @@ MAX_SAMPLES = 10_000_000  # plants of one Monte Carlo set: a million chunks of t
 def add_parser(subparsers) -> None:
     mc = subparsers.add_parser("montecarlo", help="every controller on many plants drawn from the uncertainty box, "
                                "on Dask",
-                               description="Draws N plants (θ's physical parameters over Table 2's box and a margin "
-                               "beyond, spool bandwidth, sensor noise, disturbances; see ehservo.robustness.plants), "
+                               description="Draws N plants (θ over Table 2's box and a margin beyond, Ci and kq at each "
+                               "plant's own βe; spool bandwidth, sensor noise, disturbances; see "
+                               "ehservo.robustness.plants), "
                                "runs every controller named on each in C++ batches on Dask, and writes "
                                "DIR/runs.parquet (one row per sample and controller), DIR/summary.md and "
                                "DIR/max_error.png, DIR/worst_<KEY>.png.")
@@ -30,7 +31,8 @@ def add_parser(subparsers) -> None:
                     help="controller to run (repeatable; default: all)")
     mc.add_argument("--explain-tail", type=int, default=0, metavar="K",
                     help="for each controller, the drawn values its worst plants share and its K worst plants run "
-                    "again with one change each (delay, valve, βe, noise, disturbance, networks, transformation): "
+                    "again with one change each (delay, valve, βe, noise, disturbance, θ in the box, networks, "
+                    "transformation), beside the components of θ outside the box: "
                     "tables in summary.md, DIR/tail_<KEY>.png (default 0: none; at most 50)")
     mc.add_argument("--threads", type=int, default=1,
                     help="threads of the C++ batch runner per Dask task (default 1)")
@@ -59,7 +61,7 @@ def run(args, out: TextIO) -> int:
     keys = check_controllers(base, args.controller)
     where = args.scheduler or f"a LocalCluster of {workers} workers"
     out.write(f"{args.samples} plants × {len(keys)} controllers ({', '.join(keys)}) of {path}, drawn: "
-              f"{', '.join(plants.vary)} (margin {plants.margin:g}, seed {plants.seed}), on {where}\n")
+              f"{', '.join(plants.vary)} ({plants.margins()}, seed {plants.seed}), on {where}\n")
     out.flush()
     started = time.perf_counter()
     try:
@@ -79,8 +81,9 @@ def run(args, out: TextIO) -> int:
         out.write(f"explaining {k}'s tail: its {len(worst)} worst plants, each run again with one change\n")
         out.flush()
         ablated = tail.ablate(plants, k, worst, args.threads)
+        outside = {i: tail.outside_box(base.to_dict(), tail.sample_plant(plants, i, base)) for i in worst}
         tails[k] = (worst, ablated, tail.markdown(k, st["label"], mine, tail.association(mine), ablated,
-                                                  st["p95_max_abs_e"]))
+                                                  st["p95_max_abs_e"], outside))
     with staged(out_dir) as (staging, written):
         mc_report.write_parquet(staging / "runs.parquet", rows)
         title = f"Monte Carlo: {base.name}, {args.samples} plants"
@@ -93,14 +96,14 @@ def run(args, out: TextIO) -> int:
             mine = [r for r in ablated if r.sample == worst[0] and r.change != "as drawn"]
             fixed = [r.change for r in mine if not r.diverged and r.max_abs_e <= p95] or \
                 [min(mine, key=lambda r: r.max_abs_e if not r.diverged else math.inf).change]
-            changes = tail.ablations(base.to_dict(), k)
+            changes = tail.ablations(base.to_dict(), k, tail.sample_plant(plants, worst[0], base))
             png = tail.worst_figure(plants, k, worst[0], {c: changes[c] for c in fixed}, staging / f"tail_{k}.png",
                                     title).name
             extra += [*lines, f"![{png}]({png})", ""]
         setup = [f"scenario `{shown(path)}`" + (f", overrides {', '.join(f'`{k} = {toml_literal(v)}`' for k, v in plants.overrides)}"
                                                 if plants.overrides else ""),
-                 f"{args.samples} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, margin "
-                 f"{plants.margin:g} (distributions: `ehservo.robustness.plants`)",
+                 f"{args.samples} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, "
+                 f"{plants.margins()} (distributions: `ehservo.robustness.plants`)",
                  mc_report.window_of(rows),
                  f"{len(rows)} runs in {elapsed:.1f} s on {where} ({len(rows) / elapsed:.0f} runs/s)",
                  "every run: `runs.parquet`, one row per (sample, controller)"]

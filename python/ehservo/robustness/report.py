@@ -115,7 +115,7 @@ def window_of(rows: Sequence[dict]) -> str:
 
 
 def drawn_keys(rows: Sequence[dict]) -> list[str]:
-    """The columns of the drawn values: dotted keys with more than one value among the rows (a noise seed is
+    """The columns of the drawn values (and θ, theta.theta1 …): dotted keys with more than one value among the rows (a noise seed is
     drawn too, but is no parameter)."""
     keys = [k for k in (rows[0] if rows else {}) if "." in k and not k.endswith(".seed")]
     return [k for k in keys if isinstance(rows[0][k], (int, float)) and not isinstance(rows[0][k], bool)
@@ -178,6 +178,6 @@ def worst_figure(rows: Sequence[dict], key: str, path: Path, title: str, worst_s
     for ax in list(axes.flat)[len(keys):]:
         ax.set_visible(False)
     fig.suptitle(f"{title}: max |e| of {key} ({mine[0]['label'] if mine else key}) against each drawn value; "
-                 f"red: the worst {worst_share:.0%}" + ("; top line: diverged" if (~np.isfinite(e)).any() else ""),
+                 f"red: the worst {100 * worst_share:g} %" + ("; top line: diverged" if (~np.isfinite(e)).any() else ""),
                  fontsize=9)
     return save_figure(fig, path)

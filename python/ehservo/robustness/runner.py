@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Optional, Sequence, TextIO
 
-from ehservo import _core
+from ehservo import _core, theta
 from ehservo.margin import unclean_reason
 from ehservo.progress import Progress
 from ehservo.robustness.plants import PlantSet
@@ -21,7 +21,8 @@ RESULT_COLUMNS = ("max_abs_e", "rms_e", "window_start_s", "window_end_s", "run_m
 
 def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[str], threads: int = 1) -> list[dict]:
     """One Dask task: the samples' plants, every controller on each, in C++. One row per (sample, controller):
-    the sample, the controller, the drawn values, then RESULT_COLUMNS: max |e| and RMS e over the metrics
+    the sample, the controller, the drawn values, the plant's θ (theta.theta1 … theta.theta4: what the
+    controllers' box bounds), then RESULT_COLUMNS: max |e| and RMS e over the metrics
     window and the window itself; max |e|, max |u| and the saturated share over the whole run, the funnel
     share, diverged, clean."""
     base = plants.base()
@@ -31,9 +32,11 @@ def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[st
     results = _core.run_batch(list(configs), list(controllers), threads)
     rows = []
     for i, values, per_controller in zip(samples, drawn, results):
+        plant = {**d["plant"], **{k.removeprefix("plant."): v for k, v in values.items() if k.startswith("plant.")}}
+        th = {f"theta.theta{j + 1}": float(t) for j, t in enumerate(theta.of_plant(plant))}
         for key in controllers:
             m = per_controller[key]
-            rows.append({"sample": int(i), "controller": key, "label": base.label(key), **values,
+            rows.append({"sample": int(i), "controller": key, "label": base.label(key), **values, **th,
                          **{k: m[k] for k in RESULT_COLUMNS[:7]}, "funnel_share": m["funnel_violation_share"],
                          "diverged": m["diverged"], "clean": not unclean_reason(m, limit)})
     return rows

@@ -6,9 +6,10 @@ Two views of one Monte Carlo set (``runner.run_plants`` rows of one controller):
 - **association**: Spearman's rank correlation of max |e| with every drawn value over all the plants, and
   where the worst plants' values sit in the set (their median percentile: 50 % is no preference);
 - **ablation** of the k worst plants: each run again with one change at a time (``ablations``): no input
-  delay, an ideal valve (no spool dynamics), the nominal bulk modulus, no sensor noise, no disturbance,
-  and for PPNARC without its networks, and with the other error transformation. A change that brings a
-  plant back to the bulk names what its failure is made of.
+  delay, an ideal valve (no spool dynamics), the nominal bulk modulus (θ3, θ4 kept), no sensor noise, no disturbance,
+  θ moved onto the controllers' parameter box (a plant outside it: the box, not the law, was wrong), and for
+  PPNARC without its networks, and with the other error transformation. A change that brings a plant back
+  to the bulk names what its failure is made of.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ehservo import _core
+from ehservo import _core, theta
 from ehservo.robustness.plants import PlantSet
 from ehservo.robustness.report import _max_error, drawn_keys
 
@@ -70,15 +71,62 @@ def association(rows: Sequence[dict], worst_share: float = 0.05) -> list[Associa
     return sorted(out, key=lambda a: -abs(a.spearman) if math.isfinite(a.spearman) else 0.0)
 
 
-def ablations(base: dict, key: str) -> dict[str, dict]:
-    """One change at a time, by name: overrides on a sample of a set whose scenario is `base` (to_dict())."""
+def _box(base: dict) -> tuple[np.ndarray, np.ndarray]:
+    return np.array(base["parameter_box"]["theta_min"], float), np.array(base["parameter_box"]["theta_max"], float)
+
+
+# Beyond the box by less than this share of its width is on it: the round trip θ → b, βe, Ci, kq → θ is not
+# exact, and a plant clipped onto the box must not read as outside it.
+BOX_TOLERANCE = 1e-9
+
+
+def _outside(th: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Per component of θ, how far beyond the box in shares of its width: < 0 below, > 0 above, 0 within."""
+    width = hi - lo
+    share = np.where(th < lo, (th - lo) / width, np.where(th > hi, (th - hi) / width, 0.0))
+    return np.where(np.abs(share) > BOX_TOLERANCE, share, 0.0)
+
+
+def theta_in_box(base: dict, plant: dict) -> dict:
+    """Overrides that move a plant's θ onto the parameter box of `base` (each θi clipped to [θi min, θi max]),
+    its mass and everything else kept: nothing where θ is inside. (A βe moved moves Ci and kq with it, so θ3
+    and θ4 stay where they are put.)"""
+    lo, hi = _box(base)
+    th = theta.of_plant(plant)
+    if not _outside(th, lo, hi).any():
+        return {}
+    return {f"plant.{k}": v for k, v in theta.physical(np.clip(th, lo, hi), float(plant["mass_kg"])).items()}
+
+
+def outside_box(base: dict, plant: dict) -> str:
+    """The components of a plant's θ outside the parameter box of `base`, with how far in shares of the box's
+    width, as "θ4 0.091: 18 % of the box's width below"; "" if none."""
+    lo, hi = _box(base)
+    th = theta.of_plant(plant)
+    return ", ".join(f"θ{i + 1} {t:.3g}: {100 * abs(x):.2g} % of the box's width {'below' if x < 0 else 'above'}"
+                     for i, (t, x) in enumerate(zip(th, _outside(th, lo, hi))) if x != 0)
+
+
+def nominal_bulk_modulus(base: dict, plant: dict) -> dict:
+    """Overrides that give a plant the nominal βe (θ2 of `base`'s plant) and keep its θ3 = βe·Ci/m and
+    θ4 = βe·kq/m: Ci and kq scaled with it."""
+    m = float(plant["mass_kg"])
+    th = theta.of_plant(plant)
+    th[1] = float(base["plant"]["bulk_modulus_pa"]) / m
+    return {f"plant.{k}": v for k, v in theta.physical(th, m).items() if k != "viscous_friction_n_s_per_m"}
+
+
+def ablations(base: dict, key: str, plant: dict) -> dict[str, dict]:
+    """One change at a time, by name: overrides on a sample of a set whose scenario is `base` (to_dict()),
+    `plant` the sample's own plant table."""
     spec = base["controllers"][key]
     out = {
         "no delay": {"simulation.input_delay_periods": 0},
         "ideal valve": {"plant.valve.spool_dynamics": False},
-        "nominal βe": {"plant.bulk_modulus_pa": float(base["plant"]["bulk_modulus_pa"])},
+        "nominal βe": nominal_bulk_modulus(base, plant),
         "no noise": {"plant.position_noise.enabled": False},
         "no disturbance": {f"disturbances.{n}.amplitude": 0.0 for n in base["disturbances"]},
+        "θ in the box": theta_in_box(base, plant),
     }
     if spec["type"] == "ppnarc":
         out["no networks"] = {f"controllers.{key}.networks": False}
@@ -96,13 +144,18 @@ class AblationRow:
     diverged: bool
 
 
+def sample_plant(plants: PlantSet, i: int, base=None, d: dict | None = None) -> dict:
+    """Sample i's plant table, as drawn."""
+    return plants.sample(i, base, d)[1].to_dict()["plant"]
+
+
 def ablate(plants: PlantSet, key: str, samples: Sequence[int], threads: int = 1) -> list[AblationRow]:
     """Each sample as drawn, then with each change of ablations(); in C++ batches (no cluster: k × changes runs)."""
     base = plants.base()
     d = base.to_dict()
-    changes = {"as drawn": {}, **ablations(d, key)}
     configs, labels = [], []
     for i in samples:
+        changes = {"as drawn": {}, **ablations(d, key, sample_plant(plants, i, base, d))}
         for name, extra in changes.items():
             configs.append(plants.sample(i, base, d, extra)[1])
             labels.append((i, name))
@@ -122,12 +175,12 @@ def _um(x: float) -> str:
 
 
 def markdown(key: str, label: str, rows: Sequence[dict], assoc: Sequence[Association],
-             ablated: Sequence[AblationRow], bulk_p95: float) -> list[str]:
-    """The two tables, as markdown lines."""
+             ablated: Sequence[AblationRow], bulk_p95: float, outside: dict[int, str]) -> list[str]:
+    """The two tables, as markdown lines; `outside`: outside_box() of each ablated sample."""
     lines = [f"## Why {key}'s tail fails ({label})", "",
-             f"Rank correlation of max |e| with each drawn value over {len(rows)} plants, and the median percentile "
+             f"Rank correlation of max |e| with each drawn value and θ over {len(rows)} plants, and the median percentile "
              "of the worst 5 %'s values within the set (50 % is no preference):", "",
-             "| drawn value | Spearman | worst 5 % at percentile |", "|---|---|---|"]
+             "| drawn value or θ | Spearman | worst 5 % at percentile |", "|---|---|---|"]
     lines += [f"| `{a.key}` | {a.spearman:+.2f} | {a.worst_percentile:.0f} |" for a in assoc]
     samples = list(dict.fromkeys(r.sample for r in ablated))
     changes = list(dict.fromkeys(r.change for r in ablated))
@@ -136,14 +189,14 @@ def markdown(key: str, label: str, rows: Sequence[dict], assoc: Sequence[Associa
     lines += ["", f"The {len(samples)} worst plants, each run again with one change (max |e| over the metrics "
               f"window in µm; * the funnel left at some sample of the run; the set's 95th percentile is "
               f"{_um(bulk_p95)} µm):", "",
-              "| sample | its extreme draws (percentile in the set) | " + " | ".join(changes) + " |",
-              "|---" * (len(changes) + 2) + "|"]
+              "| sample | its extreme draws (percentile in the set) | θ outside the box | " + " | ".join(changes) + " |",
+              "|---" * (len(changes) + 3) + "|"]
     for i in samples:
         cells = []
         for c in changes:
             r = cell[(i, c)]
             cells.append(("diverged" if r.diverged else _um(r.max_abs_e)) + (" *" if r.funnel_held is False else ""))
-        lines.append(f"| {i} | {corners[i] or '—'} | " + " | ".join(cells) + " |")
+        lines.append(f"| {i} | {corners[i] or '—'} | {outside[i] or '—'} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
@@ -160,7 +213,8 @@ def extreme_draws(rows: Sequence[dict], samples: Sequence[int], share: float = 0
         for k in keys:
             p = float(np.mean(values[k] < by_sample[i][k]))
             if p <= share or p >= 1 - share:
-                found.append(f"{k.removeprefix('plant.').removeprefix('disturbances.')} {100 * p:.0f} %")
+                found.append(f"{k.removeprefix('plant.').removeprefix('disturbances.').removeprefix('theta.')} "
+                             f"{100 * p:.0f} %")
         out[i] = ", ".join(found)
     return out
 
