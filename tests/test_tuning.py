@@ -40,6 +40,7 @@ def test_the_tail_objectives_see_the_worst_plants_and_the_funnel():
     assert tuning.Objective("worst").of(rows) == pytest.approx(5e-3)
     assert tuning.Objective("cvar", tail_share=0.1).of(rows) == pytest.approx((5e-3 + 1.9e-3) / 2)  # worst 2
     assert tuning.Objective("cvar", tail_share=0.12).of(rows) == pytest.approx((5e-3 + 1.9e-3 + 1.8e-3) / 3)
+    assert tuning.Objective("cvar", tail_share=0.025).describe() == "CVaR of the worst 2.5 % of max |e|"  # not "2%"
     outside = [dict(r) for r in rows]
     outside[0]["funnel_share"] = 0.5  # the best plant, half its run outside the funnel
     assert tuning.Objective("worst", funnel_weight_m=9e-3).of(outside) == pytest.approx(5e-3)
@@ -126,7 +127,50 @@ def test_a_study_starts_from_the_files_own_gains_and_is_the_same_for_a_seed(tmp_
     assert {k: float(first[k]) for k in ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m")} == {
         k: pytest.approx(own[k], rel=1e-12) for k in ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m")}
     assert float(first["objective_m"]) == pytest.approx(start, rel=1e-3)  # printed to 4 digits
-    assert "CVaR of the worst 10% of max |e|" in (tmp_path / "a" / "summary.md").read_text(encoding="utf-8")
+    assert "CVaR of the worst 10 % of max |e|" in (tmp_path / "a" / "summary.md").read_text(encoding="utf-8")
+
+
+def test_validation_adopts_only_gains_better_where_tuned_and_where_not():
+    v = lambda own, tuned, improved: tuning.Validation(8, 4, own, tuned, improved)  # noqa: E731
+    assert v(2e-4, 1e-4, True).adopted
+    assert not v(1e-4, 2e-4, True).adopted  # better on the tuning plants, worse on the others: overfitted
+    assert not v(1e-4, 1e-4, True).adopted  # no better: the file stands
+    assert not v(2e-4, 1e-4, False).adopted  # no trial beat the file's gains where they were tuned
+    assert v(1e-4, 2e-4, True).describe() == ("validated on 8 plants of seed 4: the file's gains 0.0001, the tuned "
+                                              "0.0002: not adopted: the file's own gains kept")
+    result = tuning.TuningResult("PID", {"controllers.PID.kp_per_m": 300.0}, 1e-4, 2e-4, tuning.Objective(), [], None)
+    assert tuning.gains_to_write(result, None) == result.overrides  # no validation: the tuned
+    assert tuning.gains_to_write(result, v(2e-4, 1e-4, True)) == result.overrides
+    assert tuning.gains_to_write(result, v(1e-4, 2e-4, True)) == {}  # not adopted: the file's own
+
+
+def test_tune_validates_on_plants_of_another_seed_and_writes_what_it_adopts(tmp_path, capsys):
+    tuned_pid = config_root() / "cases" / "tuned" / "case2_PID_1khz_delay1.toml"
+    own = ehservo.load_case(str(tuned_pid)).to_dict()["controllers"]["PID"]
+    gains = ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m")
+    # one trial: the file's own gains, the same on any plants, never adopted; four from a poor kp: adopted
+    for trials, start in (("1", []), ("4", ["--set", "controllers.PID.kp_per_m=20"])):
+        out = tmp_path / trials
+        assert cli.main(["tune", str(tuned_pid), "--controller", "PID", "--period", "1e-3", "--delay", "1",
+                         "--trials", trials, "--plants", "3", "--seed", "3", "--workers", "1", "--validate", "3",
+                         "--validation-seed", "8", *FAST, *start, "--out", str(out)]) == 0
+        said = capsys.readouterr().out
+        found = re.search(r"validated on 3 plants of seed 8: the file's gains (\S+), the tuned (\S+): (adopted|not "
+                          r"adopted: the file's own gains kept)\n", said)
+        assert found, said
+        own_value, tuned_value, verdict = float(found.group(1)), float(found.group(2)), found.group(3)
+        summary = (out / "summary.md").read_text(encoding="utf-8")
+        assert "validation plants of seed 8" in summary and found.group(1) in summary
+        written = tomllib.loads((out / "tuned.toml").read_text(encoding="utf-8"))["controllers"]["PID"]
+        with open(out / "trials.csv", encoding="utf-8") as f:
+            best = min(csv.DictReader(f), key=lambda t: float(t["objective_m"]))
+        if trials == "1":
+            assert own_value == tuned_value and verdict != "adopted"
+            assert {k: written[k] for k in gains} == {k: own[k] for k in gains}
+        else:
+            assert verdict == "adopted" and tuned_value < own_value
+            assert {k: written[k] for k in gains} == {k: pytest.approx(float(best[k])) for k in gains}
+            assert best["kp_per_m"] != "20.0"
 
 
 def test_own_params_outside_the_ranges_are_not_enqueued():
@@ -178,6 +222,9 @@ TUNE_BAD = [
     (["--objective", "cvar", "--tail-share", "0"], "--tail-share: the tail share must lie in (0, 1], got 0.0"),
     (["--funnel-weight", "-1"], "--funnel-weight: the funnel weight must be a finite number >= 0 m"),
     (["--controller", "PID", "--transformation", "barrier"], "controller PID (pid) has no error transformation"),
+    (["--validate", "-1"], "--validate must be >= 0 plants, got -1"),
+    (["--validate", "4", "--seed", "6", "--validation-seed", "6"], "--validation-seed 6: the tuning's own --seed"),
+    (["--validate", "4", "--validation-seed", "-3"], "--validation-seed must be >= 0, got -3"),
 ]
 
 

@@ -23,7 +23,8 @@ def add_parser(subparsers) -> None:
                                description="Searches one controller's gains (TPE, seeded; ranges in "
                                "ehservo.robustness.tuning) for the least 95th-percentile (or worst, or CVaR) max |e| "
                                "over a fixed set of plants at the period and delay given, trials on Dask; writes DIR/tuned.toml (the "
-                               "scenario with the tuned gains), DIR/trials.csv, DIR/history.png, DIR/importance.png, "
+                               "scenario with the tuned gains; with --validate, the file's own unless the tuned do better on "
+                               "plants of another seed too), DIR/trials.csv, DIR/history.png, DIR/importance.png, "
                                "DIR/summary.md.")
     tu.add_argument("scenario", metavar="SCENARIO", help="a case number (1, 2, 3) or a scenario file")
     tu.add_argument("--controller", required=True, metavar="KEY", help="the controller to tune, e.g. C1 or PID")
@@ -46,6 +47,11 @@ def add_parser(subparsers) -> None:
     tu.add_argument("--transformation", action="append", choices=("linear", "barrier"), default=[],
                     help="PPNARC's error transformation: once to fix it, twice (linear and barrier) to search it "
                     "(default: the scenario's)")
+    tu.add_argument("--validate", type=int, default=0, metavar="N",
+                    help="then run the file's own gains and the tuned ones on N plants of --validation-seed and "
+                    "write the tuned gains only if they do better there too (default 0: no validation)")
+    tu.add_argument("--validation-seed", type=int, metavar="SEED",
+                    help="seed of the validation plants, not --seed (default: --seed + 1)")
     tu.add_argument("--storage", metavar="URL", help="Optuna storage to resume from, e.g. sqlite:///study.db")
     tu.add_argument("--study-name", metavar="NAME", help="the study's name in the storage (default: scenario-KEY)")
     cluster_arguments(tu)
@@ -65,6 +71,14 @@ def run(args, out: TextIO) -> int:
         raise UsageError(f"--period must be > 0 s, got {args.period}")
     if args.delay < 0:
         raise UsageError(f"--delay must be >= 0 periods, got {args.delay}")
+    if args.validate < 0:
+        raise UsageError(f"--validate must be >= 0 plants, got {args.validate}")
+    validation_seed = args.seed + 1 if args.validation_seed is None else args.validation_seed
+    if args.validate and validation_seed == args.seed:
+        raise UsageError(f"--validation-seed {validation_seed}: the tuning's own --seed, so its plants would be the "
+                         f"tuning's; give another, e.g. --validation-seed {args.seed + 1}")
+    if args.validation_seed is not None and args.validation_seed < 0:
+        raise UsageError(f"--validation-seed must be >= 0, got {args.validation_seed}")
     if not 0 <= args.max_saturated <= 1:
         raise UsageError(f"--max-saturated must lie in [0, 1], got {args.max_saturated}")
     if args.storage is not None:
@@ -109,14 +123,21 @@ def run(args, out: TextIO) -> int:
             result = tuning.tune(client, plants, args.plants, key, args.trials, args.seed, objective=objective,
                                  transformations=args.transformation, storage=args.storage,
                                  study_name=args.study_name, progress=out)
+            validation = None
+            if args.validate:
+                out.write(f"validating {key}: the file's gains and the tuned on {args.validate} plants of seed "
+                          f"{validation_seed}\n")
+                out.flush()
+                validation = tuning.validate(client, plants, args.validate, validation_seed, result, progress=out)
     except (ClusterError, tuning.TuningError) as exc:
         raise UsageError(str(exc)) from None
-    tuned = ehservo.load_case_text(plants.text, plants.name, {**dict(plants.overrides), **result.overrides})
+    tuned = ehservo.load_case_text(plants.text, plants.name,
+                                   {**dict(plants.overrides), **tuning.gains_to_write(result, validation)})
     header = (f"{base.name} with {key}'s gains tuned by `ehservo tune` (ehservo {ehservo.__version__}): "
-              f"{args.trials} trials, {args.plants} plants of seed {plants.seed}, margin {plants.margin:g}, "
+              f"{args.trials} trials, {args.plants} plants of seed {plants.seed}, {plants.margins()}, "
               f"drawn {', '.join(plants.vary)}; period {args.period:g} s, delay {args.delay}. Objective (the "
               f"{objective.describe()}) {result.start_value:.4g} with the file's gains, {result.best_value:.4g} "
-              f"tuned.\n"
+              f"tuned" + (f"; {validation.describe()}" if validation is not None else "") + ".\n"
               f"Source: {shown(path)}"
               + ("".join(f"\nOverride: {k} = {toml_literal(v)}" for k, v in file_overrides.items())))
     with staged(out_dir) as (staging, written):
@@ -125,16 +146,18 @@ def run(args, out: TextIO) -> int:
         tuning.write_plots(staging, result)
         setup = [f"scenario `{shown(path)}`, controller {key} ({base.label(key)}), period {args.period:g} s, delay "
                  f"{args.delay}", f"{args.plants} plants, seed {plants.seed}, drawn: {', '.join(plants.vary)}, "
-                 f"margin {plants.margin:g}", f"objective: the {objective.describe()}, max |e| over each run's metrics "
+                 f"{plants.margins()}", f"objective: the {objective.describe()}, max |e| over each run's metrics "
                  f"window, the last {tuned.to_dict()['metrics']['window_s']:g} s of its "
                  f"{tuned.to_dict()['simulation']['duration_s']:g} s"
                  + (f"; error transformation {' or '.join(args.transformation)}" if args.transformation else ""),
                  f"{len(result.trials)} trials (TPE, seed {args.seed}) in "
                  f"{time.perf_counter() - started:.0f} s on {where}",
                  "`tuned.toml`: the scenario with the tuned gains; `trials.csv`: every trial"]
-        (staging / "summary.md").write_text(tuning.summary_markdown(f"Tuning {key} of {base.name}", setup, result),
-                                            encoding="utf-8")
-    if result.best_value >= result.start_value:
+        (staging / "summary.md").write_text(tuning.summary_markdown(f"Tuning {key} of {base.name}", setup, result,
+                                                                    validation), encoding="utf-8")
+    if validation is not None:
+        out.write(validation.describe() + "\n")
+    elif result.best_value >= result.start_value:
         out.write("no trial beat the scenario's own gains: keep the file's\n")
     out.write(f"objective {result.start_value:.4g} with the file's gains, {result.best_value:.4g} tuned; wrote "
               f"{', '.join(p.name for p in written)} to {out_dir}\n")

@@ -50,7 +50,7 @@ from typing import Optional, Sequence, TextIO
 
 import numpy as np
 
-from ehservo.robustness.plants import PlantSet
+from ehservo.robustness.plants import PLANT_DRAW, PlantSet
 from ehservo.progress import Progress
 from ehservo.robustness.runner import run_plants
 
@@ -75,6 +75,10 @@ class Gain:
 
     def value(self, x: float):
         return [float(v) * x for v in self.scales] if self.scales is not None else x
+
+    def of(self, spec: dict):
+        """Its value in a controller's to_dict() entry (the dotted key looked up)."""
+        return functools.reduce(lambda d, k: d[k], self.key.split("."), spec)
 
 
 def search_space(spec: dict, period_s: float) -> list[Gain]:
@@ -121,7 +125,7 @@ class Objective:
 
     def describe(self) -> str:
         what = {"p95": "95th percentile", "worst": "worst plant",
-                "cvar": f"CVaR of the worst {self.tail_share:.0%}"}[self.statistic]
+                "cvar": f"CVaR of the worst {100 * self.tail_share:g} %"}[self.statistic]
         funnel = (f" + {self.funnel_weight_m:g} m × share outside the funnel" if self.funnel_weight_m > 0 else "")
         return f"{what} of max |e|{funnel}"
 
@@ -179,8 +183,7 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
         raise TuningError(f"controller {controller} ({spec['type']}) has no error transformation to choose")
 
     def evaluate(overrides: dict) -> float:
-        trial_plants = dataclasses.replace(plants, overrides=plants.overrides + tuple(overrides.items()))
-        return objective.of(run_plants(client, trial_plants, n_plants, [controller]))
+        return objective_on(client, plants, n_plants, controller, overrides, objective)
 
     def gains_of(params: dict) -> dict:
         out = {f"controllers.{controller}.{g.key}": g.value(params[g.key]) for g in space}
@@ -198,7 +201,8 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     # What the trials were measured on: a stored study resumes only on the same.
     setup = json.dumps({"scenario": plants.text, "overrides": [list(o) for o in plants.overrides],
-                        "vary": list(plants.vary), "margin": plants.margin, "plant_seed": plants.seed,
+                        "vary": list(plants.vary), "margin": plants.margin, "theta_margin": plants.theta_margin,
+                        "plant_draw": PLANT_DRAW, "plant_seed": plants.seed,
                         "plants": n_plants, "controller": controller, "sampler_seed": seed,
                         "objective": dataclasses.asdict(objective), "transformations": transformations},
                        sort_keys=True, default=str)
@@ -212,8 +216,9 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
         study.set_user_attr("ehservo_setup", setup)
     elif stored != setup:
         raise TuningError(f"study '{study.study_name}' in {storage} was tuned on another setup (scenario, "
-                          "overrides, period, delay, plants, seeds, --vary, --margin or --max-saturated differ): "
-                          "resume it with the same options, or give --study-name a new name")
+                          "overrides, period, delay, plants, seeds, --vary, --margin, --theta-margin, how plants are "
+                          "drawn or --max-saturated differ): resume it with the same options, or give --study-name a "
+                          "new name")
     if not study.trials:
         own = own_params(spec, space, transformations)
         if own is not None:  # the first trial: the file's own gains, so the search starts where the file stands
@@ -235,12 +240,60 @@ def tune(client, plants: PlantSet, n_plants: int, controller: str, trials: int, 
                         start_value=start, objective=objective, trials=history, study=study)
 
 
+def objective_on(client, plants: PlantSet, n_plants: int, controller: str, overrides: dict,
+                 objective: Objective, progress: Optional[TextIO] = None, label: str = "") -> float:
+    """The objective of `controller` with `overrides` (gains) on plants 0 … n_plants − 1 of `plants`; progress
+    of the runs (named `label`) on `progress`."""
+    with_gains = dataclasses.replace(plants, overrides=plants.overrides + tuple(overrides.items()))
+    return objective.of(run_plants(client, with_gains, n_plants, [controller], progress=progress, label=label))
+
+
+@dataclass(frozen=True)
+class Validation:
+    """The file's own gains and the tuned ones on plants of another seed, by the tuning's objective."""
+
+    plants: int
+    seed: int
+    own_value: float
+    tuned_value: float
+    improved_on_tuning: bool  # the best trial beat the file's own gains on the tuning plants
+
+    @property
+    def adopted(self) -> bool:
+        """The tuned gains replace the file's only if they do better where they were tuned and where not."""
+        return self.improved_on_tuning and self.tuned_value < self.own_value
+
+    def describe(self) -> str:
+        verdict = "adopted" if self.adopted else "not adopted: the file's own gains kept"
+        return (f"validated on {self.plants} plants of seed {self.seed}: the file's gains {self.own_value:.4g}, "
+                f"the tuned {self.tuned_value:.4g}: {verdict}")
+
+
+def gains_to_write(result: TuningResult, validation: Optional[Validation]) -> dict:
+    """The gains `tuned.toml` gets, as overrides: the tuned, unless a validation did not adopt them ({}: the
+    file's own)."""
+    return {} if validation is not None and not validation.adopted else result.overrides
+
+
+def validate(client, plants: PlantSet, n_plants: int, seed: int, result: TuningResult,
+             progress: Optional[TextIO] = None) -> Validation:
+    """`result`'s gains and the scenario's own on n_plants plants of the same set with seed `seed`; progress
+    of each on `progress` (ehservo.progress)."""
+    other = dataclasses.replace(plants, seed=seed)
+    own = objective_on(client, other, n_plants, result.controller, {}, result.objective, progress,
+                       f"validating {result.controller}: the file's gains")
+    tuned = objective_on(client, other, n_plants, result.controller, result.overrides, result.objective, progress,
+                         f"validating {result.controller}: the tuned gains")
+    return Validation(plants=n_plants, seed=seed, own_value=own, tuned_value=tuned,
+                      improved_on_tuning=result.best_value < result.start_value)
+
+
 def own_params(spec: dict, space: Sequence[Gain], transformations: Sequence[str]) -> Optional[dict]:
     """The trial parameters of the controller's own gains (a scaled vector: 1), None if one lies outside its
     range or its error transformation is not among those searched."""
     params = {}
     for g in space:
-        value = 1.0 if g.scales is not None else functools.reduce(lambda d, k: d[k], g.key.split("."), spec)
+        value = 1.0 if g.scales is not None else g.of(spec)
         if not g.low <= value <= g.high:
             return None
         params[g.key] = float(value)
@@ -289,11 +342,20 @@ def write_plots(out_dir: Path, result: TuningResult) -> list[Path]:
     return written
 
 
-def summary_markdown(title: str, setup: Sequence[str], result: TuningResult) -> str:
+def summary_markdown(title: str, setup: Sequence[str], result: TuningResult,
+                     validation: Optional[Validation] = None) -> str:
     worse = result.best_value >= result.start_value
+    kept = validation is not None and not validation.adopted
     lines = [f"# {title}", "", *[f"- {s}" for s in setup], "",
              *([f"**No trial beat the scenario's own gains** ({result.start_value:.4g}): the tuned file holds the "
-                "best trial's, which are no better; keep the file's.", ""] if worse else []),
+                "best trial's, which are no better; keep the file's.", ""] if worse and validation is None else []),
+             *([f"**{'Not adopted' if kept else 'Adopted'}** on {validation.plants} validation plants of seed "
+                f"{validation.seed} (the same set, another seed; the same objective): the file's own gains "
+                f"{validation.own_value:.4g}, the tuned {validation.tuned_value:.4g}"
+                + ("" if validation.improved_on_tuning else "; and no trial beat the file's own gains on the "
+                   "tuning plants") + ". "
+                + ("`tuned.toml` holds the file's own gains; the table below is the best trial's."
+                   if kept else "`tuned.toml` holds the tuned gains."), ""] if validation is not None else []),
              f"Objective (the {result.objective.describe()} over the plants, a bad run counting {PENALTY_M} m, "
              f"plus {PENALTY_M} m × the share of bad runs): the scenario's own gains {result.start_value:.4g}, tuned "
              f"{result.best_value:.4g} after {len(result.trials)} trials.", "", "| gain | tuned |", "|---|---:|"]
