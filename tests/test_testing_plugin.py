@@ -4,6 +4,7 @@ beyond their tolerances, Monte Carlo plants as parameters, and the vcan skip and
 
 from __future__ import annotations
 
+import base64
 import json
 import threading
 import time
@@ -76,6 +77,29 @@ def test_outcomes_margins_intervals_and_artifacts_of_failing_tests_only(pytester
 
     props = {p.get("name"): p.get("value") for p in ET.parse(junit).getroot().iter("property")}
     assert float(props["case1 C1: max_abs_e"]) > 0 and "rig rig.toml: max_abs_e_running" in props
+
+
+def test_the_html_report_links_the_artifacts_and_embeds_the_figures(pytester, tmp_path):
+    pytester.makepyfile(test_user="""
+from ehservo.testing import assert_always
+
+def test_too_tight(ehservo_run):
+    run = ehservo_run(1, controller="C1", overrides={"simulation.duration_s": 1.0, "metrics.window_s": 1.0})
+    assert_always(run, "abs_e", "<", 1e-9, during=(0.5, 1.0))
+
+def test_loose(ehservo_run):
+    run = ehservo_run(1, controller="C1", overrides={"simulation.duration_s": 1.0, "metrics.window_s": 1.0})
+    assert_always(run, "abs_e", "<", 1.0)
+""")
+    artifacts, html = tmp_path / "artifacts", tmp_path / "report.html"
+    result = pytester.runpytest(f"--ehservo-artifacts={artifacts}", f"--html={html}", "--self-contained-html")
+    result.assert_outcomes(passed=1, failed=1)
+    page = html.read_text(encoding="utf-8")
+    folder = artifacts / "test_user.py_test_too_tight"
+    assert folder.as_uri() in page and "ehservo artifacts" in page  # the link to the failure's folder
+    embedded = (folder / "check0_abs_e.png").read_bytes()
+    assert base64.b64encode(embedded).decode("ascii") in page  # the figure itself, not a path to it
+    assert "test_loose" in page and not (artifacts / "test_user.py_test_loose").exists()
 
 
 def test_the_default_artifacts_go_under_pytests_basetemp_and_a_plain_assert_leaves_the_runs(pytester):
