@@ -60,17 +60,22 @@ nav:
       - Benchmarks: benchmarks.md
       - Open choices: choices.md
       - The paper profile: calibration/calibration.md
-      - Tuning (the 95th percentile, then two tail retunes):
+      - Tuning (the 95th percentile, then three tail retunes):
           - "PPNARC (C1)": tuning/case2_C1/summary.md
           - "PPNARC (C1), tail 1": tuning/case2_C1/tail_1/summary.md
           - "PPNARC (C1), tail 2": tuning/case2_C1/tail_2/summary.md
+          - "PPNARC (C1), tail 3": tuning/case2_C1/tail_3/summary.md
           - "PPARC (C3)": tuning/case2_C3/summary.md
           - "PPARC (C3), tail 1": tuning/case2_C3/tail_1/summary.md
           - "PPARC (C3), tail 2": tuning/case2_C3/tail_2/summary.md
+          - "PPARC (C3), tail 3": tuning/case2_C3/tail_3/summary.md
           - "PID": tuning/case2_PID/summary.md
           - "PID, tail 1": tuning/case2_PID/tail_1/summary.md
           - "PID, tail 2": tuning/case2_PID/tail_2/summary.md
+          - "PID, tail 3": tuning/case2_PID/tail_3/summary.md
+          - "Which round ships": tuning/validation.md
       - "PPNARC's tail": tail/case2_C1/summary.md
+      - "PPNARC's tail, the box wrong": tail/case2_C1_wrong_box/summary.md
   - Design:
       - Architecture: architecture.md
       - Derivation: derivation.md

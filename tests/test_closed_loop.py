@@ -222,6 +222,10 @@ def test_study_command_writes_its_tables(tmp_path, capsys):
                     "Robustness over 4 plants"):
         assert heading in text
     assert text.count("| paper gains, 10 kHz, no delay |") == 1 and "| tuned, 1 kHz, 1 period of delay |" in text
+    assert "| tuned, 1 kHz, 1 period of delay, the box wrong: θ drawn up to 30 % of its width beyond it |" in text
+    robustness = text.split("Robustness over 4 plants", 1)[1]
+    # the window as the runs that did not diverge have it (the paper gains' rows diverge on every plant)
+    assert "max |e| over the metrics window [5, 10) s of each run" in robustness.split("\n\n")[1]
     elsewhere = [line for line in text.splitlines() if "Case 2's tuned gains" in line]
     assert [line.split(",")[0] for line in elsewhere] == ["| Case 1", "| the realistic rig"]
     assert elsewhere[1].split(" | ")[2] == ""  # the realistic rig has no PPARC: an empty cell, not another's

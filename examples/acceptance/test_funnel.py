@@ -1,5 +1,6 @@
 """PPNARC keeps the error inside its prescribed funnel |e| < ρ(t) on the nominal axis and on plants drawn from
-the axis's parameter box (θ's intervals, the load's mass ±20 %, the disturbances' amplitudes and phases)."""
+the axis's parameter box (θ's intervals at the nominal load), with the load's mass ±20 % (which moves every θ by
+m/m′, beyond the box as written) and the disturbances' amplitudes and phases."""
 
 from pathlib import Path
 

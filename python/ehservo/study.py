@@ -18,9 +18,7 @@ Each study is a function returning plain data; ``run_all`` writes
 
 from __future__ import annotations
 
-import functools
 import json
-import operator
 import os
 import tomllib
 from pathlib import Path
@@ -31,6 +29,7 @@ import numpy as np
 from ehservo import _core
 from ehservo.margin import period_margin
 from ehservo.progress import Progress
+from ehservo.robustness.plants import DEFAULT_MARGIN, DEFAULT_VARY, PlantSet
 from ehservo.scenarios import case_path, config_root, load_case, loop_overrides
 
 
@@ -138,6 +137,10 @@ CANOPEN_LOOP = (1e-3, 1)  # period, delay
 # integrated at 50 µs for it. The tuned files were tuned on these plants (seed 1); the study draws others.
 ROBUSTNESS_OVERRIDES = {"plant.valve.spool_natural_frequency_rad_s": 3769.9, "simulation.plant_substeps": 2}
 TUNING_SEED, STUDY_SEED = 1, 2
+# A box that is wrong: θ drawn up to this share of the box's width beyond it on each side (the rest of the set
+# as in every other row), against the controllers' box as given (the projection (14) holds θ̂ inside it, the
+# robust gains (37), (43) assume it).
+WRONG_BOX_MARGIN = 0.3
 
 
 def tuned_scenario(case: int, key: str) -> Path:
@@ -150,18 +153,19 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progres
     (robustness.plants' default distributions): the README's table (``table = "loops"``: the three loops of
     the module docstring), then what separates them (``table = "parts"``: the paper's gains with a noiseless
     sensor, the period without the delay, the paper's gains with only the robust terms softened as tuned,
-    the tuned gains without the delay, and tuned PPNARC without its networks), and the tuned gains on the
+    the tuned gains without the delay, tuned PPNARC without its networks, and the tuned gains on plants whose θ
+    lies up to WRONG_BOX_MARGIN of the box's width outside the box the controllers are given), and the tuned gains on the
     same box about Case 1's scenario and the realistic rig (``table = "elsewhere"``)."""
-    from ehservo.robustness.plants import DEFAULT_MARGIN, DEFAULT_VARY, PlantSet
     from ehservo.robustness.report import statistics
     from ehservo.robustness.runner import run_plants
     from ehservo.robustness.tuning import search_space
 
-    def plant_set(path: Path, overrides: dict, vary=DEFAULT_VARY) -> PlantSet:
-        return PlantSet.of_scenario(path, overrides, vary=vary, margin=DEFAULT_MARGIN, seed=seed)
+    def plant_set(path: Path, overrides: dict, vary=DEFAULT_VARY, theta_margin=None) -> PlantSet:
+        return PlantSet.of_scenario(path, overrides, vary=vary, margin=DEFAULT_MARGIN, seed=seed,
+                                    theta_margin=theta_margin)
 
-    def tuned(key: str, **overrides) -> PlantSet:
-        return plant_set(tuned_scenario(ROBUSTNESS_CASE, key), overrides)
+    def tuned(key: str, theta_margin=None, **overrides) -> PlantSet:
+        return plant_set(tuned_scenario(ROBUSTNESS_CASE, key), overrides, theta_margin=theta_margin)
 
     def tuned_robust_terms(key: str) -> dict:
         robust = load_case(tuned_scenario(ROBUSTNESS_CASE, key)).to_dict()["controllers"][key]["robust"]
@@ -171,8 +175,7 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progres
         """The gains `ehservo tune` searched for `key`, as tuned for Case 2, as overrides of controller `as_key`
         of another scenario."""
         spec = load_case(tuned_scenario(ROBUSTNESS_CASE, key)).to_dict()["controllers"][key]
-        out = {f"controllers.{as_key}.{g.key}": np.asarray(functools.reduce(operator.getitem, g.key.split("."), spec)
-                                                           ).tolist() for g in search_space(spec, CANOPEN_LOOP[0])}
+        out = {f"controllers.{as_key}.{g.key}": np.asarray(g.of(spec)).tolist() for g in search_space(spec, CANOPEN_LOOP[0])}
         if spec["type"] == "ppnarc":
             out[f"controllers.{as_key}.error_transformation"] = spec["error_transformation"]
         return out
@@ -196,6 +199,8 @@ def robustness_study(client, plants: int = 1000, seed: int = STUDY_SEED, progres
          lambda key: tuned(key, **{"simulation.input_delay_periods": 0})),
         ("parts", "tuned PPNARC without its networks, 1 kHz, 1 period of delay", funnel[:1],
          lambda key: tuned(key, **{f"controllers.{key}.networks": False})),
+        ("parts", f"tuned, 1 kHz, 1 period of delay, the box wrong: θ drawn up to {100 * WRONG_BOX_MARGIN:g} % of its "
+         "width beyond it", ROBUSTNESS_CONTROLLERS, lambda key: tuned(key, theta_margin=WRONG_BOX_MARGIN)),
     ]
     labels = base.to_dict()["controllers"]
     for name, path in (("Case 1", case_path(1)), ("the realistic rig", config_root() / "realistic.toml")):
@@ -265,9 +270,13 @@ def _markdown(study: dict) -> str:
         lines.append(f"| {r['case']} | {r['controller']} ({r['label']}) | {cell(r['as_printed'])} | {cell(r['projected'])} |")
     if "robustness" in study:
         rows = study["robustness"]
+        # the window as a run that did not diverge has it (a diverged run's ends where it stopped)
+        window = next((r["window"] for r in rows if "[" in r["window"] and "diverged" not in r["window"]),
+                      rows[0]["window"])
         lines += ["", f"## Robustness over {rows[0]['runs']} plants (Case {ROBUSTNESS_CASE}): max |e| "
                   "over the metrics window, and the share of clean runs", "",
-                  f"{rows[0]['window']}. The same plants in every cell (`ehservo.robustness.plants`, seed {STUDY_SEED}, margin 0.1; the "
+                  f"{window}. The same plants in every cell (`ehservo.robustness.plants`, seed {STUDY_SEED}, margin "
+                  f"{DEFAULT_MARGIN:g} unless the row says; the "
                   f"tuned gains were tuned on other plants, seed {TUNING_SEED}), with a 600 Hz spool drawn over "
                   "240-960 Hz. A diverged run counts as infinite in the percentiles.", "",
                   robustness_table([r for r in rows if r["table"] == "loops"]), "",
@@ -296,9 +305,9 @@ def robustness_table(rows: list[dict]) -> str:
             if r is None:
                 cells.append("")
                 continue
-            held = "—" if r.get("funnel_held_share") is None else f"{r['funnel_held_share']:.0%}"
+            held = "—" if r.get("funnel_held_share") is None else f"{r['funnel_held_share']:.1%}"
             cells.append(f"{e(r['median_max_abs_e'])} / {e(r['p95_max_abs_e'])} / {e(r['worst_max_abs_e'])}, "
-                         f"{r['clean_share']:.0%}, {held}")
+                         f"{r['clean_share']:.1%}, {held}")
         lines.append(f"| {loop} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
