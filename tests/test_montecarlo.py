@@ -74,7 +74,9 @@ def test_every_draw_lies_in_its_widened_interval():
     box = d["parameter_box"]
     assert (lo, hi) == pytest.approx((m * box["theta_min"][0] - 0.2 * m * (box["theta_max"][0] - box["theta_min"][0]),
                                       m * box["theta_max"][0] + 0.2 * m * (box["theta_max"][0] - box["theta_min"][0])))
-    assert bounds["plant.valve_gain_kq"][0] < m * box["theta_min"][3] / beta < bounds["plant.valve_gain_kq"][1]
+    w4 = box["theta_max"][3] - box["theta_min"][3]  # kq's interval at the nominal βe: m·θ4/βe over the widened box
+    assert bounds["plant.valve_gain_kq"] == pytest.approx((m * (box["theta_min"][3] - 0.2 * w4) / beta,
+                                                           m * (box["theta_max"][3] + 0.2 * w4) / beta))
     at_drawn_bulk = ("plant.internal_leakage_m3_per_s_pa", "plant.valve_gain_kq")  # θ3, θ4: see the next test
     for i in range(40):
         drawn = plants.draws(i, d)
@@ -239,6 +241,9 @@ MC_BAD = [
     (["--samples", "4", "--margin", "nan"], "--margin nan: must be a finite number >= 0"),
     (["--samples", "4", "--theta-margin", "-0.1"], "--theta-margin -0.1: must be a finite number >= 0"),
     (["--samples", "4", "--theta-margin", "3"], "--theta-margin 3 makes bulk_modulus non-physical"),
+    (["--samples", "4", "--theta-margin", "nan"], "--theta-margin nan: must be a finite number >= 0"),
+    (["--samples", "4", "--vary", "spool,noise", "--theta-margin", "0.3"],
+     "--theta-margin 0.3: --vary draws no component of θ"),
     (["--samples", "4", "--controller", "C9"], "no controller 'C9'"),
     (["--samples", "4", "--workers", "0"], "--workers must be >= 1"),
     (["--samples", "4", "--seed", "-1"], "--seed must be >= 0, got -1"),

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import ehservo
+from ehservo.robustness import plants as mc
 from ehservo.robustness.plants import MonteCarloError, PlantSet, check_plant_set
 from ehservo.scenarios import config_root
 
@@ -80,6 +81,30 @@ def test_no_shipped_scenario_is_refused(path):
 def test_a_monte_carlo_set_whose_fast_spools_the_step_cannot_hold_is_refused_before_any_run():
     plants = PlantSet.of_scenario(TUNED, {"simulation.plant_substeps": 2}, vary=("spool",), margin=0.0, seed=1)
     with pytest.raises(MonteCarloError, match=r"simulation\.plant_substeps: .*or more would do"):
+        check_plant_set(plants)
+
+
+def test_a_monte_carlo_set_whose_plants_fail_only_together_is_refused_before_any_run():
+    # A stiff oil on a light mass: at this 13.7 ms plant step each end of βe and of m alone keeps the oil spring
+    # inside RK4's region, their corner does not, and the set draws plants near that corner.
+    overrides = {"simulation.controller_period_s": 0.0137, "simulation.plant_substeps": 1,
+                 "plant.valve.spool_dynamics": False, "metrics.window_s": 1.0, "simulation.duration_s": 2.0}
+    plants = PlantSet.of_scenario(ehservo.case_path(2), overrides, vary=("bulk_modulus", "mass"), margin=0.1, seed=1)
+    d = plants.base().to_dict()
+    for u in (u for u in mc.UNCERTAINTIES if u.name in plants.vary):
+        for iv in u.intervals(d):
+            for end in iv.widened(0.1):
+                ehservo.load_case(2, {**overrides, iv.key: end})  # each end alone loads
+    refused = []
+    for i in range(200):
+        try:
+            plants.sample(i)
+        except ehservo.ConfigError as exc:
+            refused.append(str(exc))
+    assert refused and "oil spring" in refused[0]
+    with pytest.raises(MonteCarloError, match=r"--margin 0\.1: the plants at a corner of the drawn intervals "
+                       r"\(plant\.bulk_modulus_pa = 2\.58e\+08, plant\.mass_kg = 76\) are refused: "
+                       r"simulation\.plant_substeps: 1 .*oil spring.*2 or more would do"):
         check_plant_set(plants)
 
 

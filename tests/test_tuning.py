@@ -225,6 +225,10 @@ TUNE_BAD = [
     (["--validate", "-1"], "--validate must be >= 0 plants, got -1"),
     (["--validate", "4", "--seed", "6", "--validation-seed", "6"], "--validation-seed 6: the tuning's own --seed"),
     (["--validate", "4", "--validation-seed", "-3"], "--validation-seed must be >= 0, got -3"),
+    (["--validation-seed", "5"], "--validation-seed 5: validates nothing without --validate N"),
+    (["--validate", "0", "--validation-seed", "5"], "--validation-seed 5: validates nothing without --validate N"),
+    (["--validate", "10000001"], "--validate must be at most 10,000,000 plants, got 10000001"),
+    (["--plants", "10000001"], "--plants must be at most 10,000,000 plants, got 10000001"),
 ]
 
 

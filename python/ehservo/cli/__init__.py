@@ -30,10 +30,9 @@ from typing import Optional, Sequence, TextIO
 
 import ehservo
 # The public names of the single-module cli.py, still importable from here.
-from ehservo.cli.common import PROG, Parser, UsageError, parse_set, trace_overrides
+from ehservo.cli.common import MAX_SAMPLES, PROG, Parser, UsageError, parse_set, trace_overrides
 from ehservo.cli.jobs import (CSV_CHANNELS, CSV_CHUNK_ROWS, MAX_CSV_ROWS, Job, controller_record, run_job, run_jobs,
                               write_traces_csv)
-from ehservo.cli.montecarlo import MAX_SAMPLES
 
 #: The sub-commands, in the order ``ehservo --help`` lists them: modules of this package. A new command is a new
 #: module and its name here.

@@ -161,6 +161,9 @@ def cluster_options(workers: Optional[int]) -> int:
     return workers
 
 
+MAX_SAMPLES = 10_000_000  # plants of one Monte Carlo set: a million chunks of tasks at most
+
+
 def plant_set(args, path: Path, overrides: dict):
     """The Monte Carlo set of --vary, --margin, --theta-margin and --seed on the scenario, checked before any run."""
     from ehservo.robustness.plants import DEFAULT_VARY, MonteCarloError, PlantSet, check_plant_set

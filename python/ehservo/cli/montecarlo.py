@@ -7,12 +7,11 @@ import sys
 import time
 from typing import TextIO
 
-from ehservo.cli.common import (UsageError, check_controllers, check_out_dir, cluster_arguments, cluster_options,
-                                parse_set, plant_set, plant_set_arguments, scenario_file, shown)
+from ehservo.cli.common import (MAX_SAMPLES, UsageError, check_controllers, check_out_dir, cluster_arguments,
+                                cluster_options, parse_set, plant_set, plant_set_arguments, scenario_file, shown)
 from ehservo.staging import staged
 from ehservo.scenarios import toml_literal
 
-MAX_SAMPLES = 10_000_000  # plants of one Monte Carlo set: a million chunks of tasks at most
 
 
 def add_parser(subparsers) -> None:

@@ -7,10 +7,14 @@ from pathlib import Path
 from typing import TextIO
 
 import ehservo
-from ehservo.cli.common import (UsageError, check_controllers, check_out_dir, cluster_arguments, cluster_options,
-                                load, parse_set, plant_set, plant_set_arguments, scenario_file, shown)
+from ehservo.cli.common import (MAX_SAMPLES, UsageError, check_controllers, check_out_dir, cluster_arguments,
+                                cluster_options, load, parse_set, plant_set, plant_set_arguments, scenario_file, shown)
 from ehservo.staging import staged
 from ehservo.scenarios import toml_literal
+
+# --validation-seed's default, from --seed: not + 1, which for the default --seed 1 is the robustness table's
+# seed 2 (ehservo study): gains chosen on the plants they are then judged on would be judged on their own choice.
+VALIDATION_SEED_OFFSET = 2
 
 
 def tuning_statistics() -> tuple:
@@ -51,7 +55,7 @@ def add_parser(subparsers) -> None:
                     help="then run the file's own gains and the tuned ones on N plants of --validation-seed and "
                     "write the tuned gains only if they do better there too (default 0: no validation)")
     tu.add_argument("--validation-seed", type=int, metavar="SEED",
-                    help="seed of the validation plants, not --seed (default: --seed + 1)")
+                    help="seed of the validation plants, not --seed (default: --seed + 2)")
     tu.add_argument("--storage", metavar="URL", help="Optuna storage to resume from, e.g. sqlite:///study.db")
     tu.add_argument("--study-name", metavar="NAME", help="the study's name in the storage (default: scenario-KEY)")
     cluster_arguments(tu)
@@ -67,18 +71,23 @@ def run(args, out: TextIO) -> int:
     for flag, value in (("--trials", args.trials), ("--plants", args.plants)):
         if value < 1:
             raise UsageError(f"{flag} must be >= 1, got {value}")
+    for flag, value in (("--plants", args.plants), ("--validate", args.validate)):
+        if value > MAX_SAMPLES:
+            raise UsageError(f"{flag} must be at most {MAX_SAMPLES:,} plants, got {value}")
     if not args.period > 0:
         raise UsageError(f"--period must be > 0 s, got {args.period}")
     if args.delay < 0:
         raise UsageError(f"--delay must be >= 0 periods, got {args.delay}")
     if args.validate < 0:
         raise UsageError(f"--validate must be >= 0 plants, got {args.validate}")
-    validation_seed = args.seed + 1 if args.validation_seed is None else args.validation_seed
-    if args.validate and validation_seed == args.seed:
-        raise UsageError(f"--validation-seed {validation_seed}: the tuning's own --seed, so its plants would be the "
-                         f"tuning's; give another, e.g. --validation-seed {args.seed + 1}")
+    if args.validation_seed is not None and not args.validate:
+        raise UsageError(f"--validation-seed {args.validation_seed}: validates nothing without --validate N")
     if args.validation_seed is not None and args.validation_seed < 0:
         raise UsageError(f"--validation-seed must be >= 0, got {args.validation_seed}")
+    validation_seed = args.seed + VALIDATION_SEED_OFFSET if args.validation_seed is None else args.validation_seed
+    if args.validate and validation_seed == args.seed:
+        raise UsageError(f"--validation-seed {validation_seed}: the tuning's own --seed, so its plants would be the "
+                         f"tuning's; give another, e.g. --validation-seed {args.seed + VALIDATION_SEED_OFFSET}")
     if not 0 <= args.max_saturated <= 1:
         raise UsageError(f"--max-saturated must lie in [0, 1], got {args.max_saturated}")
     if args.storage is not None:

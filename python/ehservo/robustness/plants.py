@@ -25,15 +25,16 @@ quantity changes no other quantity's θ or value, except that Ci and kq follow a
 Why θ, not the physical parameters, is drawn: θ3 = βe·Ci/m and θ4 = βe·kq/m carry βe. Drawn independently of
 βe at a 10 % margin, Ci and kq put θ3, θ4 far outside the box (θ4 down to 0.086 against θ4min = 0.12 on
 Case 2's box: a soft oil with a low-gain valve), where the projection (14) cannot follow and the robust gain
-(43) does not hold. A set is the box the controllers are given, so its plants are in it: the default margin
-already takes θ 10 % of the box's width beyond it on each side, and ``--theta-margin`` asks for a box wrong by
-a chosen share. Drawing the mass (a load the controllers' model does not know) moves every θ by m/m′ too:
+(43) does not hold. A set is drawn about the box the controllers are given: θ over it and the margin's share
+of its width beyond on each side (at the default 10 %, about half of the plants have some θ outside the box
+itself, none by more than 10 % of its width), and ``--theta-margin`` asks for a box wrong by a chosen share. Drawing the mass (a load the controllers' model does not know) moves every θ by m/m′ too:
 such a set tests the box wider than written.
 
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -213,9 +214,25 @@ class PlantSet:
         return drawn, load_case_text(self.text, self.name, {**overrides, **drawn, **(extra or {})})
 
 
+# The quantities the plant's modes depend on together: the plant step's stability (RK4's region for the fastest
+# mode, the oil spring's βe·A²/(V·m) with its damping, the spool) is checked at every corner of their intervals.
+JOINT = ("friction", "bulk_modulus", "leakage", "valve_gain", "mass", "spool", "period")
+
+
+def _ends(u: Uncertainty, d: dict, margin: float, drawn: dict) -> list[dict]:
+    """u's values at each corner of its widened intervals, as draw() gives them after `drawn`."""
+    scale = _nominal_per_drawn_bulk(d, drawn) if u.at_drawn_bulk else 1.0
+    ends = []
+    for iv in u.intervals(d):
+        lo, hi = iv.widened(0.0 if iv.integer else margin)
+        ends.append([(iv.key, int(v) if iv.integer else v * scale) for v in (lo, hi)])
+    return [{**u.fixed(d), **dict(corner)} for corner in itertools.product(*ends)]
+
+
 def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
-    """Refuses, before any run, a set whose widened intervals leave what is physical: every interval's ends
-    must load and validate as the scenario's values. Returns the base scenario."""
+    """Refuses, before any run, a set whose widened intervals leave what is physical or what the scenario
+    accepts: each quantity's ends alone, then every corner of the JOINT quantities together, must load and
+    validate as the scenario's values. Returns the base scenario."""
     try:
         base = plants.base()
     except _core.ConfigError as exc:
@@ -226,33 +243,45 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
     for flag, margin in (("--margin", plants.margin), ("--theta-margin", plants.theta_margin)):
         if margin is not None and not (margin >= 0 and math.isfinite(margin)):
             raise MonteCarloError(f"{flag} {margin}: must be a finite number >= 0")
+    drawn = [u for u in UNCERTAINTIES if u.name in plants.vary]
+    if plants.theta_margin is not None and not any(u.of_theta for u in drawn):
+        raise MonteCarloError(f"--theta-margin {plants.theta_margin:g}: --vary draws no component of θ "
+                              f"(friction, bulk_modulus, leakage, valve_gain)")
     d = base.to_dict()
-    bulk = next(u for u in UNCERTAINTIES if u.name == "bulk_modulus")
-    # Ci and kq reach their ends at the other end of a drawn βe: the factors nominal βe / drawn βe at its ends
-    beta_ends = (tuple(_nominal_per_drawn_bulk(d, {iv.key: end}) for iv in bulk.intervals(d)
-                       for end in iv.widened(plants.margin_of(bulk)))
-                 if bulk.name in plants.vary else (1.0,))
-    for u in UNCERTAINTIES:
-        if u.name not in plants.vary:
-            continue
-        margin = plants.margin_of(u)
-        flag = f"--theta-margin {margin:g}" if u.of_theta and plants.theta_margin is not None else f"--margin {margin:g}"
-        scales = beta_ends if u.at_drawn_bulk else (1.0,)
+
+    def flag(u: Uncertainty) -> str:
+        theta = u.of_theta and plants.theta_margin is not None
+        return f"--theta-margin {plants.margin_of(u):g}" if theta else f"--margin {plants.margin_of(u):g}"
+
+    def refusal(values: dict) -> Optional[str]:
+        overrides = {**dict(plants.overrides), **values}
+        if "simulation.controller_period_s" in values:
+            overrides.update(loop_overrides(base, values["simulation.controller_period_s"]))
+        try:
+            load_case_text(plants.text, plants.name, overrides)
+        except _core.ConfigError as exc:
+            return f"{exc.issues[0][1]}: {exc.issues[0][2]}"
+        return None
+
+    for u in drawn:
         for iv in u.intervals(d):
-            lo, hi = iv.widened(0.0 if iv.integer else margin)
-            if not lo > 0 and iv.key != "simulation.input_delay_periods":
+            lo, _ = iv.widened(0.0 if iv.integer else plants.margin_of(u))
+            if lo < 0:
                 raise MonteCarloError(
-                    f"{flag} makes {u.name} non-physical: {iv.key} would reach {lo:.4g} "
-                    f"(from [{iv.lo:.4g}, {iv.hi:.4g}]); it must stay > 0")
-            for end in (lo * min(scales), hi * max(scales)):
-                value = int(end) if iv.integer else end
-                try:
-                    overrides = {**dict(plants.overrides), **u.fixed(d), iv.key: value}
-                    if iv.key == "simulation.controller_period_s":
-                        overrides.update(loop_overrides(base, value))
-                    load_case_text(plants.text, plants.name, overrides)
-                except _core.ConfigError as exc:
-                    issue = exc.issues[0]
-                    raise MonteCarloError(f"{flag}: {u.name} at an end of its interval, {iv.key} = "
-                                          f"{value:.4g}, is refused: {issue[1]}: {issue[2]}") from None
+                    f"{flag(u)} makes {u.name} non-physical: {iv.key} would reach {lo:.4g} "
+                    f"(from [{iv.lo:.4g}, {iv.hi:.4g}]); it must stay >= 0")
+        for values in _ends(u, d, plants.margin_of(u), {}):
+            why = refusal(values)
+            if why:
+                shown = ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
+                raise MonteCarloError(f"{flag(u)}: {u.name} at an end of its interval, {shown}, is refused: {why}")
+    corners = [{}]
+    for u in (u for u in drawn if u.name in JOINT):
+        corners = [{**c, **v} for c in corners for v in _ends(u, d, plants.margin_of(u), c)]
+    for values in corners if len(corners) > 2 else ():  # one quantity alone: its ends, checked above
+        why = refusal(values)
+        if why:
+            shown = ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
+            raise MonteCarloError(f"{', '.join(sorted({flag(u) for u in drawn if u.name in JOINT}))}: the plants at "
+                                  f"a corner of the drawn intervals ({shown}) are refused: {why}")
     return base
