@@ -27,31 +27,36 @@ test: setup docs vm-prepare test-cpp test-cpp-arm64 test-fuzz test-python test-a
 vm-prepare:
 	.venv/bin/python -m ehservo.vcan_vm --prepare
 
+# One build tree per architecture, build/cpp and build/arm64, for the C++ tests and the Debian packages alike:
+# the packages built after the tests (tests/test_packages.py) compile nothing again. cpack installs what was
+# built (CMAKE_SKIP_INSTALL_ALL_DEPENDENCY), so `make deb` alone builds ehservo-rt, not the tests.
+CMAKE_TREE = -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON -DCMAKE_SKIP_INSTALL_ALL_DEPENDENCY=ON
+ARM64 = --toolchain packaging/aarch64-linux-gnu.cmake
+
 test-cpp:
-	cmake -S . -B build/cpp -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON >/dev/null
+	cmake -S . -B build/cpp $(CMAKE_TREE) >/dev/null
 	cmake --build build/cpp
-	ctest --test-dir build/cpp --output-on-failure
+	ctest --test-dir build/cpp --output-on-failure -j 2
 
 # The same unit tests built for arm64 with Debian's cross toolchain, run by
 # ctest through qemu-aarch64 (CMAKE_CROSSCOMPILING_EMULATOR): a
 # wrong-architecture assumption fails here.
 test-cpp-arm64:
-	cmake -S . -B build/arm64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=ON \
-	  --toolchain packaging/aarch64-linux-gnu.cmake >/dev/null
+	cmake -S . -B build/arm64 $(CMAKE_TREE) $(ARM64) >/dev/null
 	cmake --build build/arm64
-	ctest --test-dir build/arm64 --output-on-failure
+	ctest --test-dir build/arm64 --output-on-failure -j 2
 
 # The Debian packages of ehservo-rt, amd64 (native) and arm64 (cross-built),
 # into build/deb/, each checked by lintian (no errors). Install with dpkg -i.
 deb: setup-system
 	@[ "$$(dpkg --print-architecture)" = amd64 ] || { echo "make deb: builds on an amd64 machine (arm64 by cross-compiling)"; exit 2; }
-	cmake -S . -B build/deb-amd64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=OFF >/dev/null
-	cmake --build build/deb-amd64
-	cmake -S . -B build/deb-arm64 -G Ninja -DCMAKE_BUILD_TYPE=Release -DEHSERVO_BUILD_TESTS=OFF \
-	  --toolchain packaging/aarch64-linux-gnu.cmake >/dev/null
-	cmake --build build/deb-arm64
+	cmake -S . -B build/cpp $(CMAKE_TREE) >/dev/null
+	cmake -S . -B build/arm64 $(CMAKE_TREE) $(ARM64) >/dev/null
 	rm -rf build/deb && mkdir -p build/deb
-	for arch in amd64 arm64; do (cd build/deb-$$arch && cpack -G DEB -B $(CURDIR)/build/deb >/dev/null) || exit 1; done
+	for tree in cpp arm64; do \
+	  cmake --build build/$$tree --target ehservo-rt ehservo_package_docs || exit 1; \
+	  (cd build/$$tree && cpack -G DEB -B $(CURDIR)/build/deb >/dev/null) || exit 1; \
+	done
 	rm -rf build/deb/_CPack_Packages
 	lintian --fail-on error build/deb/*.deb
 	@ls build/deb/*.deb
@@ -89,8 +94,11 @@ bench: setup
 bench-soak: setup
 	.venv/bin/python bench/soak.py --duration 3600
 
+# On two pytest-xdist workers (a test file each at a time: a module's fixtures run once), then the tests
+# that must run alone: the VM's (its emulated rig falls behind beside another test) and those marked alone.
 test-python:
-	.venv/bin/python -m pytest
+	.venv/bin/python -m pytest -n 2 --dist loadfile -m "not vm and not alone"
+	.venv/bin/python -m pytest -m "vm or alone"
 
 # examples/acceptance/, as a third party runs it: the wheel installed into build/acceptance/venv.
 test-acceptance:

@@ -299,6 +299,7 @@ def edited_case3():
         put(original)
 
 
+@pytest.mark.alone  # a test on another worker loading case 3 meanwhile would read the edit
 def test_an_edited_scenario_of_the_checkout_is_what_a_case_number_runs(edited_case3):
     # .venv holds the checkout, editable (scripts/setup.sh): a case number reads the working tree, not a copy
     # installed at set-up; a new interpreter, as a user's next command would be

@@ -39,6 +39,10 @@ function(ehservo_add_test target)
   target_link_libraries(${target} PRIVATE ehservo_doctest ${ARG_LIBS})
   target_compile_options(${target} PRIVATE ${EHSERVO_TEST_WARNINGS})
   target_compile_definitions(${target} PRIVATE EHSERVO_CONFIG_DIR="${EHSERVO_TEST_CONFIG_DIR}" ${ARG_DEFINITIONS})
+  # One translation unit per executable (a unity build): Eigen and the headers are compiled once, not once per
+  # test file, which halves the tests' build (natively and for arm64). Whether each header compiles on its own
+  # is the header check's question below, where every header keeps a translation unit of its own.
+  set_target_properties(${target} PROPERTIES UNITY_BUILD ON UNITY_BUILD_BATCH_SIZE 0)
   # Each discovered test runs the executable filtered to its one test case.
   # A filter that matches nothing would let doctest exit 0 having run no
   # test, so pass only on doctest's summary of exactly one case run and
@@ -189,12 +193,16 @@ if(CMAKE_GENERATOR MATCHES "Ninja")
 elseif(CMAKE_GENERATOR MATCHES "Makefiles")
   set(EHSERVO_KEEP_GOING -- -k)
 endif()
-add_test(NAME ehservo_header_tests/build
-         COMMAND ${CMAKE_COMMAND} --build ${CMAKE_BINARY_DIR} --config $<CONFIG> --target ehservo_header_tests
-                 ${EHSERVO_KEEP_GOING})
-set_tests_properties(ehservo_header_tests/build PROPERTIES FIXTURES_SETUP ehservo_header_tests)
-add_test(NAME ehservo_header_tests/link_and_run COMMAND ehservo_header_tests)
-set_tests_properties(ehservo_header_tests/link_and_run PROPERTIES FIXTURES_REQUIRED ehservo_header_tests)
+# Natively only: whether a header compiles on its own does not depend on the architecture, and the arm64 tree
+# compiles the headers through its unit tests and ehservo-rt (the check took two thirds of its ctest run).
+if(NOT CMAKE_CROSSCOMPILING)
+  add_test(NAME ehservo_header_tests/build
+           COMMAND ${CMAKE_COMMAND} --build ${CMAKE_BINARY_DIR} --config $<CONFIG> --target ehservo_header_tests
+                   ${EHSERVO_KEEP_GOING})
+  set_tests_properties(ehservo_header_tests/build PROPERTIES FIXTURES_SETUP ehservo_header_tests)
+  add_test(NAME ehservo_header_tests/link_and_run COMMAND ehservo_header_tests)
+  set_tests_properties(ehservo_header_tests/link_and_run PROPERTIES FIXTURES_REQUIRED ehservo_header_tests)
+endif()
 
 # ---- the directions, read from the includes themselves -----------------------
 # Every violation at once with file, line and what the subsystem may include

@@ -31,12 +31,7 @@ const std::string& case1_text() {
   return text;
 }
 
-// Replaces the first occurrence of `from` (which must be there).
-std::string replaced(std::string text, const std::string& from, const std::string& to) {
-  const auto at = text.find(from);
-  REQUIRE_MESSAGE(at != std::string::npos, "not in the text: ", from);
-  return text.replace(at, from.size(), to);
-}
+using ehservo_test::replaced;
 
 std::string all_issues(const LoadResult& r) {
   std::string s;

@@ -9,6 +9,8 @@
 #include <sstream>
 #include <string>
 
+#include "test_support.hpp"
+
 using namespace ehservo;
 
 namespace {
@@ -30,11 +32,7 @@ const std::string& plan_text() {
   return text;
 }
 
-std::string replaced(std::string text, const std::string& from, const std::string& to) {
-  const auto at = text.find(from);
-  REQUIRE_MESSAGE(at != std::string::npos, "not in the text: ", from);
-  return text.replace(at, from.size(), to);
-}
+using ehservo_test::replaced;
 
 ExcitationLoadResult load(const std::string& text, const ConfigOverrides& overrides = {}) {
   return load_excitation_text(text, "edited.toml", rig(), overrides);

@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <limits>
 #include <random>
+#include <string>
 
 #include "ehservo/control/discontinuous_projection.hpp"
 #include "ehservo/sim/run_metrics.hpp"
@@ -65,6 +66,13 @@ inline ehservo::StreamingMetrics whole_run_metrics(Eigen::Index samples, double 
   ehservo::StreamingMetrics m;
   m.prepare(w);
   return m;
+}
+
+// `text` with the first occurrence of `from` (which must be there) replaced by `to`: an edited config file.
+inline std::string replaced(std::string text, const std::string& from, const std::string& to) {
+  const auto at = text.find(from);
+  REQUIRE_MESSAGE(at != std::string::npos, "not in the text: ", from);
+  return text.replace(at, from.size(), to);
 }
 
 }  // namespace ehservo_test
