@@ -3,6 +3,10 @@
 
 OUT ?= out
 
+# The targets run one after another, whatever -j says: test-cpp and the packages' test share build/cpp, and the
+# VM's tests must run alone. The builds inside are parallel (ninja, ctest -j, pytest-xdist).
+.NOTPARALLEL:
+
 setup:
 	bash scripts/setup.sh
 

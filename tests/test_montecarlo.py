@@ -88,6 +88,15 @@ def test_every_draw_lies_in_its_widened_interval():
         assert drawn["simulation.input_delay_periods"] in (0, 1)
 
 
+def test_a_negative_disturbance_amplitude_is_drawn_about_itself_not_refused():
+    # an amplitude is signed (the scenario takes -0.5): its interval is [1.5 a, 0.5 a], widened like any other
+    plants = plant_set(overrides={**FAST, "disturbances.d1_m_s2.amplitude": -0.5})
+    mc.check_plant_set(plants)
+    w = 0.1 * 0.5
+    drawn = [plants.draws(i)["disturbances.d1_m_s2.amplitude"] for i in range(50)]
+    assert all(-0.75 - w <= a <= -0.25 + w for a in drawn) and min(drawn) < -0.5 < max(drawn)
+
+
 def test_every_plants_theta_lies_in_the_widened_box_whatever_its_bulk_modulus():
     # θ3 = βe·Ci/m and θ4 = βe·kq/m: Ci and kq follow the sample's βe, so a soft oil with a low-gain valve
     # does not take θ4 out of the box the controllers are given (it did, by up to 28 %, when kq was drawn

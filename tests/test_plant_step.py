@@ -17,7 +17,8 @@ import pytest
 import ehservo
 from ehservo.robustness import plants as mc
 from ehservo.robustness.plants import MonteCarloError, PlantSet, check_plant_set
-from ehservo.scenarios import config_root
+from ehservo.scenarios import config_root, loop_overrides
+from ehservo.theta import of_plant
 
 TUNED = config_root() / "cases" / "tuned" / "case2_C1_1khz_delay1.toml"
 FAST_SPOOL = {"plant.valve.spool_dynamics": True,  # 960 Hz: the top of the study's spools
@@ -103,9 +104,49 @@ def test_a_monte_carlo_set_whose_plants_fail_only_together_is_refused_before_any
             refused.append(str(exc))
     assert refused and "oil spring" in refused[0]
     with pytest.raises(MonteCarloError, match=r"--margin 0\.1: the plants at a corner of the drawn intervals "
-                       r"\(plant\.bulk_modulus_pa = 2\.58e\+08, plant\.mass_kg = 76\) are refused: "
-                       r"simulation\.plant_substeps: 1 .*oil spring.*2 or more would do"):
+                       r"\(.*\) are refused: simulation\.plant_substeps: 1 .*oil spring.*2 or more would do") as refusal:
         check_plant_set(plants)
+    # the corner named is the stiff oil on the light mass: βe at its largest, m at its smallest
+    named = dict(re.findall(r"(plant\.[a-z_]+) = ([0-9.e+-]+)", str(refusal.value)))
+    (bulk,), (mass,) = (u.intervals(d) for u in mc.UNCERTAINTIES if u.name in ("bulk_modulus", "mass"))
+    assert float(named["plant.bulk_modulus_pa"]) == pytest.approx(bulk.widened(0.1)[1], rel=1e-3)
+    assert float(named["plant.mass_kg"]) == pytest.approx(mass.widened(0.1)[0], rel=1e-3)
+
+
+def test_a_drawn_period_is_checked_where_its_plant_step_is_longest():
+    # The plant step of a drawn period P is P / ceil(P / s), s the scenario's own: largest (s itself) at a
+    # multiple of s inside the interval, not at its ends. Here both ends give shorter steps and the stiff oil on
+    # the light mass holds there; at P = s it does not, and 3 of 20,000 plants of this set were refused at load
+    # before the check looked there.
+    overrides = {"simulation.controller_period_s": 0.0137, "simulation.plant_substeps": 1,
+                 "plant.valve.spool_dynamics": False, "metrics.window_s": 1.0, "simulation.duration_s": 2.0}
+    plants = PlantSet.of_scenario(ehservo.case_path(2), overrides, vary=("bulk_modulus", "mass", "period"),
+                                  margin=0.1, seed=1)
+    with pytest.raises(MonteCarloError, match=r"the plants at a corner .*oil spring") as refusal:
+        check_plant_set(plants)
+    period = float(re.search(r"simulation\.controller_period_s = ([0-9.e+-]+)", str(refusal.value))[1])
+    assert period == pytest.approx(0.0137, rel=1e-3)  # the one multiple of the 13.7 ms step inside [5.5, 22] ms
+    d = plants.base().to_dict()
+    ends = [c for c in mc.corners(plants, d) if c["simulation.controller_period_s"] != pytest.approx(0.0137)]
+    for corner in ends:  # at the interval's own ends every corner loads
+        ehservo.load_case(2, {**overrides, **corner,
+                              **loop_overrides(plants.base(), corner["simulation.controller_period_s"])})
+
+
+def test_the_corners_are_the_plants_the_set_draws_at_its_extremes():
+    # Ci and kq at each corner's own βe, as the draw converts them: every corner's θ at an end of the widened box
+    plants = PlantSet.of_scenario(TUNED, {}, vary=mc.DEFAULT_VARY, margin=0.1, seed=1)
+    d = plants.base().to_dict()
+    lo, hi = (np.array(d["parameter_box"][k]) for k in ("theta_min", "theta_max"))
+    lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
+    found = set()
+    for corner in mc.corners(plants, d):
+        plant = {**d["plant"], **{k.removeprefix("plant."): v for k, v in corner.items() if k.count(".") == 1}}
+        theta = of_plant(plant)
+        at_lo, at_hi = np.isclose(theta, lo, rtol=1e-9), np.isclose(theta, hi, rtol=1e-9)
+        assert (at_lo | at_hi).all(), (corner, theta)
+        found.add(tuple(at_hi))
+    assert len(found) == 16  # every combination of θ's ends
 
 
 def test_ehservo_rt_check_config_refuses_a_rig_whose_sim_step_is_unstable(tmp_path):

@@ -148,19 +148,21 @@ def test_tune_validates_on_plants_of_another_seed_and_writes_what_it_adopts(tmp_
     tuned_pid = config_root() / "cases" / "tuned" / "case2_PID_1khz_delay1.toml"
     own = ehservo.load_case(str(tuned_pid)).to_dict()["controllers"]["PID"]
     gains = ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "kv_s_per_m")
-    # one trial: the file's own gains, the same on any plants, never adopted; four from a poor kp: adopted
-    for trials, start in (("1", []), ("4", ["--set", "controllers.PID.kp_per_m=20"])):
+    # one trial: the file's own gains, the same on any plants, never adopted; four from a poor kp: adopted.
+    # The validation seed as given, or by default --seed + 2 (not + 1: the robustness table's for --seed 1)
+    for trials, start, seed in (("1", [], None), ("4", ["--set", "controllers.PID.kp_per_m=20"], "8")):
         out = tmp_path / trials
         assert cli.main(["tune", str(tuned_pid), "--controller", "PID", "--period", "1e-3", "--delay", "1",
                          "--trials", trials, "--plants", "3", "--seed", "3", "--workers", "1", "--validate", "3",
-                         "--validation-seed", "8", *FAST, *start, "--out", str(out)]) == 0
+                         *(["--validation-seed", seed] if seed else []), *FAST, *start, "--out", str(out)]) == 0
         said = capsys.readouterr().out
-        found = re.search(r"validated on 3 plants of seed 8: the file's gains (\S+), the tuned (\S+): (adopted|not "
-                          r"adopted: the file's own gains kept)\n", said)
+        seed = seed or "5"
+        found = re.search(rf"validated on 3 plants of seed {seed}: the file's gains (\S+), the tuned (\S+): (adopted|"
+                          r"not adopted: the file's own gains kept)\n", said)
         assert found, said
         own_value, tuned_value, verdict = float(found.group(1)), float(found.group(2)), found.group(3)
         summary = (out / "summary.md").read_text(encoding="utf-8")
-        assert "validation plants of seed 8" in summary and found.group(1) in summary
+        assert f"validation plants of seed {seed}" in summary and found.group(1) in summary
         written = tomllib.loads((out / "tuned.toml").read_text(encoding="utf-8"))["controllers"]["PID"]
         with open(out / "trials.csv", encoding="utf-8") as f:
             best = min(csv.DictReader(f), key=lambda t: float(t["objective_m"]))

@@ -126,8 +126,8 @@ def _nominal_per_drawn_bulk(d: dict, drawn: dict) -> float:
 
 
 def _disturbance_amplitudes(d: dict) -> list[Interval]:
-    return [Interval(f"disturbances.{n}.amplitude", 0.5 * float(d["disturbances"][n]["amplitude"]),
-                     1.5 * float(d["disturbances"][n]["amplitude"])) for n in d["disturbances"]]
+    amplitudes = {n: float(d["disturbances"][n]["amplitude"]) for n in d["disturbances"]}
+    return [Interval(f"disturbances.{n}.amplitude", *sorted((0.5 * a, 1.5 * a))) for n, a in amplitudes.items()]
 
 
 def _delay(d: dict) -> list[Interval]:
@@ -219,14 +219,38 @@ class PlantSet:
 JOINT = ("friction", "bulk_modulus", "leakage", "valve_gain", "mass", "spool", "period")
 
 
+PERIOD_KEY = "simulation.controller_period_s"
+
+
+def _points(iv: Interval, d: dict, lo: float, hi: float) -> tuple:
+    """Where in [lo, hi] the check loads a value: its ends, and for the controller period also the longest whole
+    multiple of the scenario's plant step inside: a drawn period keeps the plant step at most that step
+    (loop_overrides), and it is exactly that step, its largest, at a multiple."""
+    if iv.key != PERIOD_KEY:
+        return (lo, hi)
+    step = float(d["simulation"]["controller_period_s"]) / int(d["simulation"]["plant_substeps"])
+    inside = math.floor(hi / step * (1 + 1e-12)) * step
+    return (lo, hi, inside) if lo < inside < hi else (lo, hi)
+
+
 def _ends(u: Uncertainty, d: dict, margin: float, drawn: dict) -> list[dict]:
-    """u's values at each corner of its widened intervals, as draw() gives them after `drawn`."""
+    """u's values at each corner of its widened intervals (and the period's worst point), as draw() gives them
+    after `drawn`."""
     scale = _nominal_per_drawn_bulk(d, drawn) if u.at_drawn_bulk else 1.0
     ends = []
     for iv in u.intervals(d):
         lo, hi = iv.widened(0.0 if iv.integer else margin)
-        ends.append([(iv.key, int(v) if iv.integer else v * scale) for v in (lo, hi)])
+        ends.append([(iv.key, int(v) if iv.integer else v * scale) for v in _points(iv, d, lo, hi)])
     return [{**u.fixed(d), **dict(corner)} for corner in itertools.product(*ends)]
+
+
+def corners(plants: "PlantSet", d: dict) -> list[dict]:
+    """Every corner of the drawn JOINT quantities' widened intervals, each as the draws a sample there would
+    have (Ci and kq at the corner's βe)."""
+    out = [{}]
+    for u in (u for u in UNCERTAINTIES if u.name in plants.vary and u.name in JOINT):
+        out = [{**c, **v} for c in out for v in _ends(u, d, plants.margin_of(u), c)]
+    return out
 
 
 def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
@@ -255,8 +279,8 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
 
     def refusal(values: dict) -> Optional[str]:
         overrides = {**dict(plants.overrides), **values}
-        if "simulation.controller_period_s" in values:
-            overrides.update(loop_overrides(base, values["simulation.controller_period_s"]))
+        if PERIOD_KEY in values:
+            overrides.update(loop_overrides(base, values[PERIOD_KEY]))
         try:
             load_case_text(plants.text, plants.name, overrides)
         except _core.ConfigError as exc:
@@ -266,7 +290,7 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
     for u in drawn:
         for iv in u.intervals(d):
             lo, _ = iv.widened(0.0 if iv.integer else plants.margin_of(u))
-            if lo < 0:
+            if iv.lo >= 0 > lo:  # a signed quantity (a disturbance's amplitude) may be negative
                 raise MonteCarloError(
                     f"{flag(u)} makes {u.name} non-physical: {iv.key} would reach {lo:.4g} "
                     f"(from [{iv.lo:.4g}, {iv.hi:.4g}]); it must stay >= 0")
@@ -274,11 +298,10 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
             why = refusal(values)
             if why:
                 shown = ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
-                raise MonteCarloError(f"{flag(u)}: {u.name} at an end of its interval, {shown}, is refused: {why}")
-    corners = [{}]
-    for u in (u for u in drawn if u.name in JOINT):
-        corners = [{**c, **v} for c in corners for v in _ends(u, d, plants.margin_of(u), c)]
-    for values in corners if len(corners) > 2 else ():  # one quantity alone: its ends, checked above
+                raise MonteCarloError(f"{flag(u)}: {u.name} at an extreme of its interval, {shown}, is refused: "
+                                      f"{why}")
+    joint = corners(plants, d)
+    for values in joint if sum(u.name in JOINT for u in drawn) > 1 else ():  # one alone: checked above
         why = refusal(values)
         if why:
             shown = ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
