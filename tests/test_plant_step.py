@@ -141,8 +141,7 @@ def test_the_corners_are_the_plants_the_set_draws_at_its_extremes():
     lo, hi = lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)
     found = set()
     for corner in mc.corners(plants, d):
-        plant = {**d["plant"], **{k.removeprefix("plant."): v for k, v in corner.items() if k.count(".") == 1}}
-        theta = of_plant(plant)
+        theta = of_plant(mc.plant_table(d, corner))
         at_lo, at_hi = np.isclose(theta, lo, rtol=1e-9), np.isclose(theta, hi, rtol=1e-9)
         assert (at_lo | at_hi).all(), (corner, theta)
         found.add(tuple(at_hi))

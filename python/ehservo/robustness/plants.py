@@ -27,8 +27,9 @@ Why θ, not the physical parameters, is drawn: θ3 = βe·Ci/m and θ4 = βe·kq
 Case 2's box: a soft oil with a low-gain valve), where the projection (14) cannot follow and the robust gain
 (43) does not hold. A set is drawn about the box the controllers are given: θ over it and the margin's share
 of its width beyond on each side (at the default 10 %, about half of the plants have some θ outside the box
-itself, none by more than 10 % of its width), and ``--theta-margin`` asks for a box wrong by a chosen share. Drawing the mass (a load the controllers' model does not know) moves every θ by m/m′ too:
-such a set tests the box wider than written.
+itself, none by more than 10 % of its width), and ``--theta-margin`` asks for a box wrong by a chosen share.
+Drawing the mass (a load the controllers' model does not know) moves every θ by m/m′ too: such a set tests
+the box wider than written.
 
 """
 
@@ -54,7 +55,7 @@ class MonteCarloError(ValueError):
 
 @dataclass(frozen=True)
 class Interval:
-    """One drawn value: uniform over [lo, hi], widened by the margin, positive (Ci, kq: at the nominal βe)."""
+    """One drawn value: uniform over [lo, hi], widened by the margin (Ci, kq: at the nominal βe)."""
 
     key: str
     lo: float
@@ -253,6 +254,15 @@ def corners(plants: "PlantSet", d: dict) -> list[dict]:
     return out
 
 
+def plant_table(d: dict, values: dict) -> dict:
+    """The plant table of a sample (or a corner): the scenario's (`d`, to_dict()) with the drawn plant.* values."""
+    return {**d["plant"], **{k.removeprefix("plant."): v for k, v in values.items() if k.startswith("plant.")}}
+
+
+def _shown(values: dict) -> str:
+    return ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
+
+
 def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
     """Refuses, before any run, a set whose widened intervals leave what is physical or what the scenario
     accepts: each quantity's ends alone, then every corner of the JOINT quantities together, must load and
@@ -297,14 +307,12 @@ def check_plant_set(plants: PlantSet) -> _core.CaseConfig:
         for values in _ends(u, d, plants.margin_of(u), {}):
             why = refusal(values)
             if why:
-                shown = ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
-                raise MonteCarloError(f"{flag(u)}: {u.name} at an extreme of its interval, {shown}, is refused: "
-                                      f"{why}")
+                raise MonteCarloError(f"{flag(u)}: {u.name} at an extreme of its interval, {_shown(values)}, is "
+                                      f"refused: {why}")
     joint = corners(plants, d)
     for values in joint if sum(u.name in JOINT for u in drawn) > 1 else ():  # one alone: checked above
         why = refusal(values)
         if why:
-            shown = ", ".join(f"{k} = {v:.4g}" for k, v in values.items() if not isinstance(v, bool))
             raise MonteCarloError(f"{', '.join(sorted({flag(u) for u in drawn if u.name in JOINT}))}: the plants at "
-                                  f"a corner of the drawn intervals ({shown}) are refused: {why}")
+                                  f"a corner of the drawn intervals ({_shown(values)}) are refused: {why}")
     return base

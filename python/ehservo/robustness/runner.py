@@ -11,7 +11,7 @@ from typing import Optional, Sequence, TextIO
 from ehservo import _core, theta
 from ehservo.margin import unclean_reason
 from ehservo.progress import Progress
-from ehservo.robustness.plants import PlantSet
+from ehservo.robustness.plants import PlantSet, plant_table
 
 CHUNK_SAMPLES = 16
 
@@ -32,7 +32,7 @@ def run_chunk(plants: PlantSet, samples: Sequence[int], controllers: Sequence[st
     results = _core.run_batch(list(configs), list(controllers), threads)
     rows = []
     for i, values, per_controller in zip(samples, drawn, results):
-        plant = {**d["plant"], **{k.removeprefix("plant."): v for k, v in values.items() if k.startswith("plant.")}}
+        plant = plant_table(d, values)
         th = {f"theta.theta{j + 1}": float(t) for j, t in enumerate(theta.of_plant(plant))}
         for key in controllers:
             m = per_controller[key]
